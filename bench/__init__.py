@@ -1,0 +1,1 @@
+"""lc2 benchmarks (`make bench`): medians over repeated runs, written as JSON."""

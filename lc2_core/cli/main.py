@@ -1,0 +1,48 @@
+"""Entry point of the ``lc2`` CLI: builds the parser from the command registry."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from lc2_core.errors import Lc2Error
+
+__all__ = ["COMMANDS", "build_parser", "main"]
+
+#: command name -> module providing ``add_parser`` and ``run``.
+COMMANDS: dict[str, str] = {
+    "config": "lc2_core.cli.config_cmd",
+    "project": "lc2_core.cli.project_cmd",
+}
+
+log = logging.getLogger("lc2")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full ``lc2`` parser with every registered command."""
+    parser = argparse.ArgumentParser(prog="lc2", description=(
+        "lc2: cross-modal LiDAR-to-camera relocalization ((LC)^2) - offline tools"))
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, module in COMMANDS.items():
+        importlib.import_module(module).add_parser(sub, name)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one ``lc2`` command; an :class:`Lc2Error` becomes a one-line message, exit 2."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except Lc2Error as exc:
+        print(f"lc2 {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,76 @@
+"""Quaternions, SE(3) inverses and TUM / KITTI trajectory round trips."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lc2_core.errors import TrajectoryError
+from lc2_core.geometry import (
+    matrix_to_quaternion,
+    pose_matrix,
+    quaternion_to_matrix,
+    se3_inverse,
+    yaw_matrix,
+    yaw_of,
+)
+from lc2_core.trajectory import Trajectory, read_kitti, read_tum, write_tum
+
+
+def _random_poses(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n, 4))
+    return pose_matrix(rng.normal(size=(n, 3)) * 10, q)
+
+
+def test_quaternion_round_trip_all_branches() -> None:
+    poses = _random_poses(200)
+    q = matrix_to_quaternion(poses)
+    np.testing.assert_allclose(quaternion_to_matrix(q), poses[:, :3, :3], atol=1e-12)
+    for angle_axis in ([np.pi, 0, 0], [0, np.pi, 0], [0, 0, np.pi]):
+        import cv2
+        r, _ = cv2.Rodrigues(np.array(angle_axis, float))
+        np.testing.assert_allclose(quaternion_to_matrix(matrix_to_quaternion(r)), r, atol=1e-12)
+
+
+def test_known_quaternion_and_yaw() -> None:
+    half = np.sqrt(0.5)
+    r = quaternion_to_matrix([0, 0, half, half])  # 90 deg about z
+    np.testing.assert_allclose(r @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    assert yaw_of(yaw_matrix(0.7)) == pytest.approx(0.7)
+    with pytest.raises(TrajectoryError):
+        quaternion_to_matrix([0, 0, 0, 0])
+
+
+def test_se3_inverse() -> None:
+    poses = _random_poses(10)
+    np.testing.assert_allclose(se3_inverse(poses) @ poses, np.broadcast_to(np.eye(4), poses.shape),
+                               atol=1e-10)
+
+
+def test_tum_round_trip(tmp_path: Path) -> None:
+    traj = Trajectory(np.arange(50) * 0.1 + 1e9, _random_poses(50, 3))
+    path = tmp_path / "t.tum"
+    write_tum(path, traj)
+    back = read_tum(path)
+    np.testing.assert_allclose(back.stamps, traj.stamps, atol=1e-9)
+    np.testing.assert_allclose(back.poses, traj.poses, atol=1e-6)
+    assert not list(tmp_path.glob(".*tmp"))  # atomic write leaves no temp file
+
+
+def test_tum_errors_name_line(tmp_path: Path) -> None:
+    path = tmp_path / "bad.tum"
+    path.write_text("# header\n0 0 0 0 0 0 0 1\n1 2 3\n")
+    with pytest.raises(TrajectoryError, match=r"bad\.tum:3: expected 8 finite numbers"):
+        read_tum(path)
+
+
+def test_kitti_poses(tmp_path: Path) -> None:
+    poses = _random_poses(5)
+    path = tmp_path / "poses.txt"
+    path.write_text("\n".join(" ".join(f"{v:.12g}" for v in p[:3].ravel()) for p in poses))
+    traj = read_kitti(path)
+    np.testing.assert_allclose(traj.poses, poses, atol=1e-9)
+    np.testing.assert_allclose(traj.stamps, np.arange(5) * 0.1)
