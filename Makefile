@@ -21,7 +21,7 @@ demo: $(STAMP)
 	$(PY) -m lc2_core.demo
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check lc2_core lc2_ros test bench launch setup.py
+	$(VENV)/bin/ruff check .
 
 test: $(STAMP) lint
 	$(PY) -m pytest -q
