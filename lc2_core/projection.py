@@ -70,8 +70,8 @@ def pixel_coordinates(points: np.ndarray, lidar: LidarModel, height: int = 0, wi
     """Row, column and range of every point, before the z-buffer.
 
     Returns:
-        ``(v, u, r)``: int64 rows (``-1`` where the point falls outside the vertical FoV or
-        has no finite coordinates), int64 columns in ``[0, W)`` and float32 3-D ranges.
+        ``(v, u, r)``: int32 rows (``-1`` where the point falls outside the vertical FoV or
+        has no finite coordinates), int32 columns in ``[0, W)`` and float32 3-D ranges.
     """
     xyz = _as_xyz(points)
     h = height or lidar.beams
@@ -79,31 +79,37 @@ def pixel_coordinates(points: np.ndarray, lidar: LidarModel, height: int = 0, wi
     x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     r = np.sqrt(x * x + y * y + z * z)
     finite = np.isfinite(r) & (r > 0)
-    r_safe = np.where(finite, r, np.float32(1.0))
-    az = np.arctan2(np.where(finite, y, 0), np.where(finite, x, 1))
-    u = np.floor(np.float32(w / 2) * (np.float32(1.0) - az / _PI)).astype(np.int64) % w
+    all_finite = bool(finite.all())
+    if not all_finite:  # keep NaN / inf out of the trigonometry (and its warnings)
+        x, y, z = (np.where(finite, c, np.float32(c0)) for c, c0 in ((x, 1), (y, 0), (z, 0)))
+        r = np.where(finite, r, np.float32(1.0))
+    # u = W/2 (1 - atan2(y, x) / pi) lies in [0, W]; truncation is floor for it
+    u = (np.float32(w / 2) * (np.float32(1.0) - np.arctan2(y, x) * np.float32(1 / np.pi)))
+    u = u.astype(np.int32)
+    u[u >= w] = 0
     if ring is not None:
-        ring = np.asarray(ring).astype(np.int64).ravel()
+        ring = np.asarray(ring).astype(np.int32).ravel()
         if ring.shape[0] != xyz.shape[0]:
             raise ProjectionError(f"ring has {ring.shape[0]} entries for {xyz.shape[0]} points")
-        v = ring * h // lidar.beams
-        v = np.where((ring >= 0) & (ring < lidar.beams), v, -1)
+        v = ring * np.int32(h) // np.int32(lidar.beams)
+        v[(ring < 0) | (ring >= lidar.beams)] = -1
     else:
-        elev = np.degrees(np.arcsin(np.clip(np.where(finite, z, 0) / r_safe, -1, 1)))
+        elev = np.arcsin(np.clip(z / r, np.float32(-1), np.float32(1)))
         if lidar.uniform or h != lidar.beams:
-            up = np.float32(lidar.fov_up_deg)
-            span = np.float32(lidar.fov_up_deg - lidar.fov_down_deg)
-            v = np.floor(np.float32(h) * (up - elev) / span).astype(np.int64)
+            up = np.float32(np.radians(lidar.fov_up_deg))
+            scale = np.float32(h / np.radians(lidar.fov_up_deg - lidar.fov_down_deg))
+            vf = (up - elev) * scale
+            v = vf.astype(np.int32)
+            v[(vf < 0) | (vf >= h)] = -1
         else:
+            elev = np.degrees(elev)
             table = lidar.elevations_deg[::-1].astype(np.float32)  # ascending
             hi = np.clip(np.searchsorted(table, elev), 1, table.size - 1)
             nearer_lo = (elev - table[hi - 1]) < (table[hi] - elev)
-            asc = np.where(nearer_lo, hi - 1, hi)
-            v = (lidar.beams - 1) - asc
-            edge = (elev > lidar.fov_up_deg) | (elev < lidar.fov_down_deg)
-            v = np.where(edge, -1, v)
-        v = np.where((v >= 0) & (v < h), v, -1)
-    v = np.where(finite, v, -1)
+            v = ((lidar.beams - 1) - np.where(nearer_lo, hi - 1, hi)).astype(np.int32)
+            v[(elev > lidar.fov_up_deg) | (elev < lidar.fov_down_deg)] = -1
+    if not all_finite:
+        v[~finite] = -1
     return v, u, r
 
 
@@ -128,19 +134,29 @@ def project(points: np.ndarray, lidar: LidarModel, *, height: int = 0, width: in
     h = height or lidar.beams
     w = width or lidar.columns
     v, u, r = pixel_coordinates(points, lidar, h, w, ring)
-    keep = (v >= 0) & (r >= np.float32(min_range))
+    keep = v >= 0
+    if min_range > 0:
+        keep &= r >= np.float32(min_range)
     if max_range > 0:
         keep &= r <= np.float32(max_range)
-    idx = np.flatnonzero(keep)
-    pix = v[idx] * w + u[idx]
-    rk = r[idx]
-    best = np.full(h * w, np.inf, dtype=np.float32)
-    np.minimum.at(best, pix, rk)
-    winner = rk == best[pix]
-    index = np.full(h * w, -1, dtype=np.int64)
-    index[pix[winner]] = idx[winner]
-    best[index < 0] = 0.0
-    return RangeImage(best.reshape(h, w), index.reshape(h, w))
+    pix = v * np.int32(w) + u
+    if keep.all():  # the usual case: skip the gathers
+        idx, rk = np.arange(pix.shape[0], dtype=np.int64), r
+    else:
+        idx = np.flatnonzero(keep)
+        pix, rk = pix[idx], r[idx]
+    # z-buffer in one pass: the bit pattern of a non-negative float32 orders like the float,
+    # so (range bits << 32 | point index) is minimal for the nearest return of each pixel
+    # and carries its index along.
+    key = (rk.view(np.int32).astype(np.int64) << 32) | idx
+    best = np.full(h * w, np.iinfo(np.int64).max, dtype=np.int64)
+    np.minimum.at(best, pix, key)
+    empty = best == np.iinfo(np.int64).max
+    rng = (best >> 32).astype(np.int32).view(np.float32)
+    rng[empty] = 0.0
+    index = best & np.int64(0xFFFFFFFF)
+    index[empty] = -1
+    return RangeImage(rng.reshape(h, w), index.reshape(h, w))
 
 
 def crop_columns(width: int, hfov_deg: float, yaw_deg: float = 0.0) -> np.ndarray:
