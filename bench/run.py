@@ -25,6 +25,12 @@ __all__ = ["BENCHMARKS", "main", "timeit"]
 #: name -> "module:function"
 BENCHMARKS: dict[str, str] = {
     "projection": "bench.bench_projection:run",
+    "posegraph": "bench.bench_posegraph:run",
+    "sim": "bench.bench_sim:run",
+    "nodes": "bench.bench_nodes:run",
+    "model": "bench.bench_model:run",
+    "bags": "bench.bench_bags:run",
+    "db": "bench.bench_db:run",
 }
 
 

@@ -28,17 +28,30 @@
       variant: light  # Backbone: 'vgg16' (paper, to conv5_3) or 'light'. [one of vgg16|light]
       pooling: netvlad  # Pooling: 'gem' (phase 1) or 'netvlad' (phase 2). [one of gem|netvlad]
       clusters: 64  # NetVLAD clusters. [>= 1, <= 1024]
-      pca_dim: 1024  # Output dimension of the PCA-whitening projection; 0 = none. [>= 0, <= 65536]
-      input_height: 64  # Network input height (rows). [>= 8, <= 2048]
-      input_width: 256  # Network input width for a camera-FoV crop. [>= 8, <= 8192]
+      pca_dim: 256  # Output dimension of the PCA-whitening projection; 0 = none (256 float32 = 1 KB per database entry). [>= 0, <= 65536]
+      input_height: 32  # Network input height (rows; a 64-beam range crop is halved). [>= 8, <= 2048]
+      input_width: 128  # Network input width for a camera-FoV crop (90 deg of a 1024-column panorama is 256 columns, halved). [>= 8, <= 8192]
       weights: ''  # Model directory (safetensors + JSON); '' = the shipped model.
       inference: auto  # Inference path: auto, eager, bf16 or onnx. [one of auto|eager|bf16|onnx]
       device: auto  # auto (CUDA when present), cpu or cuda. [one of auto|cpu|cuda]
       threads: 0  # CPU threads for torch; 0 = torch's default. [>= 0, <= 1024]
+      tolerance: 0.02  # Largest L2 distance between a fast path's descriptor and the eager fp32 one for 'auto' to accept that path. [> 0.0, <= 2.0]
+      seed: 0  # Seed of the untrained weights (build_model). [>= 0]
     database:  # The geotagged disparity database.
       path: ''  # Database directory.
       index: flat  # Search index: flat (exact), ivf or hnsw. [one of flat|ivf|hnsw]
       batch_size: 16  # Images encoded per batch when building. [>= 1, <= 4096]
+      ivf_nlist: 0  # IVF lists; 0 = 4 sqrt(N). [>= 0, <= 1048576]
+      ivf_nprobe: 32  # IVF lists visited per query. [>= 1, <= 1048576]
+      hnsw_m: 32  # HNSW neighbours per node. [>= 2, <= 512]
+      hnsw_ef_construction: 80  # HNSW build-time beam width. [>= 1, <= 4096]
+      hnsw_ef_search: 64  # HNSW query-time beam width. [>= 1, <= 4096]
+      geotag_max_gap_s: 0.5  # Bag builds: an image takes its geotag from fixes / poses at most this far apart in time. [> 0.0]
+      sgbm_num_disparities: 64  # Stereo SGBM disparity range, pixels (multiple of 16). [>= 16, <= 1024]
+      sgbm_block_size: 5  # Stereo SGBM block size, pixels (odd). [>= 1, <= 31]
+      depth_model_width: 0  # Depth plug-in input width; 0 = the image's. [>= 0, <= 8192]
+      depth_model_height: 0  # Depth plug-in input height; 0 = the image's. [>= 0, <= 8192]
+      depth_model_output: disparity  # What the depth plug-in outputs. [one of disparity|depth]
     retrieval:  # Top-N search over the database.
       top_k: 5  # Candidates returned per query. [>= 1, <= 1000]
       max_distance: 0.0  # Candidates with descriptor distance above this are dropped; 0 = keep all. [>= 0.0]
@@ -47,6 +60,9 @@
       distance_m: 1.0  # Travelled distance between keyframes. [>= 0.0]
       time_s: 0.0  # Also a keyframe after this much time; 0 = distance only. [>= 0.0]
       query_distance_m: 5.0  # Travelled distance between retrieval queries. [>= 0.0]
+      max_gap_s: 2.0  # An odometry stamp this far after the last one is a jump and is dropped unless the next sample confirms it; 0 = no check. [>= 0.0]
+      max_speed_mps: 60.0  # Odometry implying a higher speed is a position jump and is dropped; 0 = no check. [>= 0.0]
+      stamp_tolerance_s: 0.05  # A scan or loop candidate belongs to the keyframe within this time of its stamp. [> 0.0]
     pose_graph:  # GTSAM pose graph and loop rejection (paper section III-D).
       odom_sigma: 0.1  # Odometry between-factor sigma (variance 1e-2, the paper's). [> 0.0]
       loop_sigma: 100.0  # Loop-factor sigma (variance 1e4, the paper's). [> 0.0]
@@ -55,6 +71,21 @@
       rejection: information  # Loop rejection: information, gnc, pcm or none. [one of information|gnc|pcm|none]
       information_threshold: 0.0  # Reject loops whose information-diagonal L2 norm is below this; 0 = automatic. [>= 0.0]
       max_iterations: 100  # Levenberg-Marquardt iterations. [>= 1, <= 100000]
+      loop_inlier_radius_m: 15.0  # Consistency scale of a geotag loop: a loop whose residual (normalised by its predicted uncertainty) is beyond this is an outlier for every rejection method. [> 0.0]
+      loop_use_altitude: false  # Loops constrain height too; false: horizontal only (GNSS altitude is poor, odometry height is good).
+      loop_chi2_probability: 0.99  # Relative-pose loops (g2o graphs): chi-square probability of the inlier gate. [> 0.0, < 1.0]
+      loop_kernel: huber  # Robust kernel of loop factors while testing them. [one of huber|cauchy|none]
+      loop_rot_sigma: 0.5  # Rotation sigma (rad) of full-pose loops (geotag yaw known and loop_position_only false). [> 0.0]
+      loop_top_k: 1  # Matches per query turned into loops (rank below this). [>= 1, <= 1000]
+      max_descriptor_distance: 0.0  # Descriptor-distance gate before the graph: loops with a larger distance are rejected; 0 = off. [>= 0.0]
+      rejection_rounds: 5  # Rounds of optimise / test / re-select loops. [>= 1, <= 100]
+      anchor_sigma_m: 1000.0  # Position sigma of the weak prior on the first keyframe (fixes the gauge before any loop). [> 0.0]
+      anchor_rot_sigma: 3.0  # Rotation sigma (rad) of that prior. [> 0.0]
+      pcm_drift: 0.05  # PCM: odometry drift allowed per metre travelled between two loops' keyframes. [>= 0.0]
+      online_check_every: 10  # Online: rerun the rejection every this many keyframes (and whenever loops are pending). [>= 1]
+      online_min_loops: 3  # Online: loops held before the first (bootstrap) solve. [>= 1]
+      online_max_checks: 10  # Online: most loops re-tested per scheduled run (bounds the cost per keyframe). [>= 0]
+      isam_relinearize_skip: 10  # iSAM2 relinearisation interval (updates). [>= 1]
     nodes:  # ROS-only settings shared by the nodes: frames and QoS.
       map_frame: map  # Global frame (REP-105).
       odom_frame: odom  # Odometry frame (REP-105).
@@ -63,3 +94,119 @@
       reliable: true  # Publish reliably (a best-effort subscriber still matches).
       publish_tf: true  # Also broadcast map -> odom on /tf when tf2_ros is present.
       diagnostics_period_s: 1.0  # Period of /diagnostics status. [> 0.0]
+      points_sensor_qos: true  # Subscribe to points with the sensor-data profile (best effort, matches any publisher); false = reliable.
+      odom_sensor_qos: false  # Subscribe to odom best effort (for a best-effort odometry publisher); false = reliability of nodes.reliable.
+      max_points: 2000000  # Clouds with more points are dropped before decoding. [>= 1]
+      pending_scans: 20  # Scans held while waiting for the odometry at their stamp. [>= 1, <= 1000]
+      pending_candidates: 20  # Loop-candidate messages held while waiting for the odometry at their stamp. [>= 1, <= 10000]
+      graph_path: ''  # Pose-graph file: reloaded at start when it exists, written by the lc2/save_graph service and at shutdown; '' = no persistence.
+      path_period_s: 1.0  # lc2/path (all corrected keyframes) is published at most this often, and after every loop update. [> 0.0]
+      camera_queries: false  # The encoder node also encodes camera/disparity images (camera queries).
+      log_throttle_s: 10.0  # Each kind of problem is logged at most once per this period (with a count of the suppressed ones). [> 0.0]
+    train:  # Two-phase encoder training (paper section III-C): GeM + contrastive, NetVLAD + triplet.
+      seed: 0  # Seed of weights, sampling and augmentation (reproducible runs). [>= 0]
+      # sessions: []  # Sessions trained on; empty = every session of the dataset.
+      max_x_m: 0.0  # Only places with map x below this are trained on (a spatial hold-out); 0 = no limit.
+      psi_range_m: 30.0  # Maximum effective range of a sensor's interest area for psi. [> 0.0]
+      tau: 0.5  # Contrastive-loss margin tau (the paper's 0.5). [> 0.0]
+      scale_aug: 0.2  # Disparity scale augmentation r: factor in [1-r, 1+r]. [>= 0.0, < 1.0]
+      fov_crops: 8  # FoV crops of the range panorama (the paper's eight). [>= 1, <= 64]
+      phase1_epochs: 3  # Phase-1 (GeM, contrastive) epochs. [>= 0]
+      phase1_places: 8  # Places per phase-1 batch (each with its neighbours). [>= 2]
+      phase1_lr: 0.001  # Phase-1 Adam learning rate. [> 0.0]
+      phase2_epochs: 3  # Phase-2 (NetVLAD, triplet) epochs. [>= 0]
+      phase2_batch: 8  # Triplets per phase-2 batch. [>= 1]
+      phase2_lr: 0.0001  # Phase-2 Adam learning rate. [> 0.0]
+      margin: 0.1  # Triplet margin m (the paper's 0.1). [> 0.0]
+      positive_m: 10.0  # Positives lie within this distance. [> 0.0]
+      negative_m: 25.0  # Negatives lie beyond this distance. [> 0.0]
+      negatives: 5  # Hard negatives per triplet (from cached descriptors). [>= 1]
+      kmeans_samples: 20000  # Local features sampled for the NetVLAD k-means. [>= 16]
+      vlad_alpha_scale: 0.1  # Scale of the NetVLAD soft-assignment sharpness at initialisation (1 = the NetVLAD paper's, nearly hard). [> 0.0]
+      steps_per_epoch: 0  # Batches per epoch; 0 = one pass over the places. [>= 0]
+      max_places: 0  # Use at most this many places per session; 0 = all. [>= 0]
+      weight_decay: 0.0001  # Adam weight decay. [>= 0.0]
+      threads: 2  # CPU threads for training; 0 = torch's default. [>= 0, <= 1024]
+    eval:  # Place-recognition evaluation (lc2 eval recall).
+      thresholds_m: [10.0, 25.0]  # Ground-truth distance thresholds, metres.
+      max_n: 25  # Longest recall@N curve. [>= 1, <= 10000]
+      batch_size: 32  # Images encoded per batch. [>= 1, <= 4096]
+      query_crops: 8  # FoV crops per LiDAR panorama (yaws 360/n apart from the camera's): a 3D view meets another view through its best crop; 1 = only the crop at the camera yaw. [>= 1, <= 64]
+    bags:  # Bag tools: lc2 replay and lc2 record.
+      replay_rate: 1.0  # Replay speed factor; 0 = as fast as possible. [>= 0.0]
+      qos_depth: 100  # History depth of replay publishers; 0 = keep all. [>= 0, <= 1000000]
+      reliable: true  # Replay publishers and record subscriptions are reliable.
+      clock_hz: 100.0  # Rate of /clock (bag time) while replaying with --clock. [> 0.0, <= 10000.0]
+      ack_timeout_s: 1.0  # Replay waits up to this long for subscribers to acknowledge after every qos_depth messages on a topic. [>= 0.0]
+      wait_subscribers_s: 0.0  # Before replaying, wait up to this long for a subscriber on every topic; 0 = do not wait. [>= 0.0]
+      discovery_period_s: 0.5  # Record: how often the graph is polled for the requested topics. [> 0.0]
+      record_qos_depth: 0  # History depth of record subscriptions; 0 = keep all, so a burst is never overwritten before it is written. [>= 0, <= 1000000]
+    sim:  # Synthetic town and sessions (lc2 sim): world, trajectories, LiDAR, odometry, GNSS.
+      seed: 0  # Seed of the town and every session (same seed -> identical data). [>= 0]
+      sessions: [day1, day2, night]  # Sessions to drive; a name containing 'night' is a night session.
+      database_session: day2  # The database session (drives the reference route).
+      blocks_x: 5  # Town size: blocks east-west. [>= 1, <= 64]
+      blocks_y: 5  # Town size: blocks north-south. [>= 1, <= 64]
+      block_min_m: 45.0  # Smallest block side, metres. [> 10.0]
+      block_max_m: 80.0  # Largest block side, metres. [> 10.0]
+      street_width_m: 12.0  # Street width between blocks (curb to curb), metres. [>= 6.0]
+      open_block_fraction: 0.15  # Fraction of blocks that are parks / open lots. [>= 0.0, <= 1.0]
+      route_length_m: 1000.0  # Length driven by each session, metres. [> 0.0]
+      trajectory_file: ''  # Drive this TUM / KITTI trajectory's shape instead of a street loop (the town is carved around it); '' = street loop.
+      trajectory_format: auto  # Format of trajectory_file (auto: .tum/.txt with 8 columns = TUM, 12 = KITTI). [one of auto|tum|kitti]
+      scan_spacing_m: 1.0  # Travelled distance between LiDAR scans (used when scan_rate_hz is 0). [> 0.0]
+      scan_rate_hz: 0.0  # Fixed scan rate (real sensors: 10); 0 = one scan per scan_spacing_m. [>= 0.0, <= 100.0]
+      image_spacing_m: 5.0  # Travelled distance between camera images. [> 0.0]
+      speed_mps: 6.0  # Mean driving speed. [> 0.0, <= 40.0]
+      lane_offset_m: 1.5  # Largest lateral offset of a session from the street centre line. [>= 0.0, <= 3.0]
+      reverse_fraction: 0.3  # Query sessions drive this fraction of their length back the other way after a U-turn. [>= 0.0, <= 0.9]
+      car_presence: 0.75  # Probability a parking slot holds a car in a session. [>= 0.0, <= 1.0]
+      car_shift_m: 1.0  # Parked cars move by up to this between sessions. [>= 0.0]
+      sensor_height_m: 1.8  # LiDAR height above the road. [> 0.0]
+      camera_scale: 0.5  # Rendered images are camera.width/height x this (0.5: 320 x 256; the encoder sees 64 x 256). [> 0.0, <= 1.0]
+      camera_max_depth_m: 150.0  # Beyond this the camera sees sky (depth 0). [> 0.0]
+      lidar_range_noise_m: 0.02  # LiDAR range noise sigma. [>= 0.0]
+      lidar_dropout: 0.01  # LiDAR random dropout probability per return. [>= 0.0, <= 1.0]
+      lidar_grazing_cos: 0.12  # Returns at incidence cosines below this drop out increasingly (grazing angles). [>= 0.0, < 1.0]
+      lidar_min_signal: 0.004  # Returns weaker than this (reflectivity x cos / (range / max_range)^2 scale) are lost: far, dark surfaces. [>= 0.0]
+      odom_yaw_drift_deg: 0.05  # Odometry yaw random walk, degrees per sqrt(metre). [>= 0.0]
+      odom_yaw_bias_deg_per_m: 0.005  # Odometry yaw-rate bias sigma, degrees per metre. [>= 0.0]
+      odom_scale_bias: 0.01  # Odometry translation-scale bias sigma (1 = 100 %). [>= 0.0, < 0.5]
+      odom_scale_drift: 0.001  # Odometry scale random walk per sqrt(metre). [>= 0.0]
+      odom_heading_error_deg: 0.0  # Initial heading error of the odometry frame (the paper's setting: 30). [>= -180.0, <= 180.0]
+      gnss_sigma_m: 2.0  # GNSS geotag horizontal noise sigma (vertical x 1.5). [>= 0.0]
+      gnss_outlier_fraction: 0.03  # Fraction of geotags that are outliers. [>= 0.0, <= 1.0]
+      gnss_outlier_sigma_m: 20.0  # Horizontal sigma of outlier geotags. [>= 0.0]
+      gnss_yaw_sigma_deg: 2.0  # Noise of the geotag heading. [>= 0.0]
+      origin_lat: 36.3725  # Geodetic origin of the map frame: latitude (KAIST). [>= -90.0, <= 90.0]
+      origin_lon: 127.3622  # Geodetic origin: longitude. [>= -180.0, <= 180.0]
+      origin_alt: 60.0  # Geodetic origin: ellipsoidal height, metres.
+      start_stamp: 1700000000.0  # Time of the first scan of the first session; later sessions start an hour apart. [>= 0.0]
+      write_bags: true  # Write a rosbag2 (mcap) per session.
+      write_png: true  # Write the overview PNG and example pairs.
+      examples: 4  # Example pairs (range image beside disparity) in the PNG. [>= 0, <= 32]
+      workers: 0  # Processes rendering sessions in parallel; 0 = one per CPU (at most one per session). The data do not depend on it. [>= 0, <= 256]
+    sim_mono:  # Monocular-depth error model of the simulated camera (disparity = a network's guess).
+      scale_log_range: 0.3  # Per-image unknown scale: exp(U(-r, r)) (0.3: x0.74..1.35). [>= 0.0, <= 3.0]
+      day_noise: 0.06  # Day: per-pixel log-depth noise sigma. [>= 0.0]
+      night_noise: 0.15  # Night: per-pixel log-depth noise sigma. [>= 0.0]
+      day_distortion: 0.1  # Day: amplitude of the smooth low-frequency log-depth distortion. [>= 0.0]
+      night_distortion: 0.25  # Night: smooth distortion amplitude. [>= 0.0]
+      day_gamma: 0.1  # Day: depth-compression exponent spread (depth^(1-g), g in [0, this]): far things look nearer. [>= 0.0, < 1.0]
+      night_gamma: 0.15  # Night: depth-compression exponent spread. [>= 0.0, < 1.0]
+      day_blur: 0.006  # Day: edge blur sigma as a fraction of the image width. [>= 0.0]
+      night_blur: 0.015  # Night: edge blur sigma (fraction of width). [>= 0.0]
+      edge_shift: 0.006  # Displacement of depth edges (fraction of width; x2 at night). [>= 0.0]
+      thin_structure: 0.012  # Structures thinner than this fraction of the width vanish into the background. [>= 0.0]
+      night_dropout: 0.08  # Night: fraction of the image lost in dark blobs (invalid). [>= 0.0, <= 1.0]
+      night_far_noise: 0.25  # Night: extra log-depth noise far away (scaled by depth / 50 m): unlit distance. [>= 0.0]
+    demo:  # ``make demo`` / ``python -m lc2_core.demo`` and the run reports (lc2 offline).
+      cache_dir: cache  # Generated town and database are cached here (relative to the working directory), keyed by their config and code version.
+      out_dir: out/demo  # Where the demo writes its report, plots and recordings.
+      query_session: night  # Session replayed through the live nodes.
+      route_length_m: 600.0  # Length of the demo's drives through the town (replaces sim.route_length_m for the demo; 0 keeps it). [>= 0.0]
+      replay_rate: 3.0  # Replay speed of the query session (x recorded speed); the report shows what the nodes received and dropped. [> 0.0, <= 100.0]
+      drain_timeout_s: 120.0  # After the replay, wait up to this long for the nodes to finish the queued messages. [> 0.0]
+      start_timeout_s: 120.0  # Wait up to this long for the nodes to come up. [> 0.0]
+      loop_true_m: 10.0  # Reports: a loop is true when the keyframe's ground-truth position lies within this distance of the matched geotag. [> 0.0]
+      recall: true  # Also run lc2 eval recall (database vs query session) for the recall@N plot.

@@ -25,10 +25,13 @@ import yaml
 from lc2_core.errors import ConfigError
 
 __all__ = [
+    "BagsConfig",
     "CameraConfig",
     "Config",
     "DatabaseConfig",
+    "DemoConfig",
     "DepthConfig",
+    "EvalConfig",
     "KeyframeConfig",
     "ModelConfig",
     "NodesConfig",
@@ -36,6 +39,9 @@ __all__ = [
     "ProjectionConfig",
     "RetrievalConfig",
     "SensorConfig",
+    "SimConfig",
+    "SimMonoConfig",
+    "TrainConfig",
     "config_from_dict",
     "config_to_dict",
     "default_config_path",
@@ -110,16 +116,21 @@ class ModelConfig:
     pooling: str = _p("netvlad", "Pooling: 'gem' (phase 1) or 'netvlad' (phase 2).",
                       choices=("gem", "netvlad"))
     clusters: int = _p(64, "NetVLAD clusters.", ge=1, le=1024)
-    pca_dim: int = _p(1024, "Output dimension of the PCA-whitening projection; 0 = none.",
-                      ge=0, le=65536)
-    input_height: int = _p(64, "Network input height (rows).", ge=8, le=2048)
-    input_width: int = _p(256, "Network input width for a camera-FoV crop.", ge=8, le=8192)
+    pca_dim: int = _p(256, "Output dimension of the PCA-whitening projection; 0 = none "
+                      "(256 float32 = 1 KB per database entry).", ge=0, le=65536)
+    input_height: int = _p(32, "Network input height (rows; a 64-beam range crop is "
+                           "halved).", ge=8, le=2048)
+    input_width: int = _p(128, "Network input width for a camera-FoV crop (90 deg of a "
+                          "1024-column panorama is 256 columns, halved).", ge=8, le=8192)
     weights: str = _p("", "Model directory (safetensors + JSON); '' = the shipped model.")
     inference: str = _p("auto", "Inference path: auto, eager, bf16 or onnx.",
                         choices=("auto", "eager", "bf16", "onnx"))
     device: str = _p("auto", "auto (CUDA when present), cpu or cuda.",
                      choices=("auto", "cpu", "cuda"))
     threads: int = _p(0, "CPU threads for torch; 0 = torch's default.", ge=0, le=1024)
+    tolerance: float = _p(0.02, "Largest L2 distance between a fast path's descriptor and the "
+                          "eager fp32 one for 'auto' to accept that path.", gt=0.0, le=2.0)
+    seed: int = _p(0, "Seed of the untrained weights (build_model).", ge=0)
 
 
 @dataclass(frozen=True)
@@ -130,6 +141,22 @@ class DatabaseConfig:
     index: str = _p("flat", "Search index: flat (exact), ivf or hnsw.",
                     choices=("flat", "ivf", "hnsw"))
     batch_size: int = _p(16, "Images encoded per batch when building.", ge=1, le=4096)
+    ivf_nlist: int = _p(0, "IVF lists; 0 = 4 sqrt(N).", ge=0, le=1048576)
+    ivf_nprobe: int = _p(32, "IVF lists visited per query.", ge=1, le=1048576)
+    hnsw_m: int = _p(32, "HNSW neighbours per node.", ge=2, le=512)
+    hnsw_ef_construction: int = _p(80, "HNSW build-time beam width.", ge=1, le=4096)
+    hnsw_ef_search: int = _p(64, "HNSW query-time beam width.", ge=1, le=4096)
+    geotag_max_gap_s: float = _p(0.5, "Bag builds: an image takes its geotag from fixes / "
+                                 "poses at most this far apart in time.", gt=0.0)
+    sgbm_num_disparities: int = _p(64, "Stereo SGBM disparity range, pixels (multiple of 16).",
+                                   ge=16, le=1024)
+    sgbm_block_size: int = _p(5, "Stereo SGBM block size, pixels (odd).", ge=1, le=31)
+    depth_model_width: int = _p(0, "Depth plug-in input width; 0 = the image's.", ge=0,
+                                le=8192)
+    depth_model_height: int = _p(0, "Depth plug-in input height; 0 = the image's.", ge=0,
+                                 le=8192)
+    depth_model_output: str = _p("disparity", "What the depth plug-in outputs.",
+                                 choices=("disparity", "depth"))
 
 
 @dataclass(frozen=True)
@@ -150,6 +177,12 @@ class KeyframeConfig:
     distance_m: float = _p(1.0, "Travelled distance between keyframes.", ge=0.0)
     time_s: float = _p(0.0, "Also a keyframe after this much time; 0 = distance only.", ge=0.0)
     query_distance_m: float = _p(5.0, "Travelled distance between retrieval queries.", ge=0.0)
+    max_gap_s: float = _p(2.0, "An odometry stamp this far after the last one is a jump and is "
+                          "dropped unless the next sample confirms it; 0 = no check.", ge=0.0)
+    max_speed_mps: float = _p(60.0, "Odometry implying a higher speed is a position jump and is "
+                              "dropped; 0 = no check.", ge=0.0)
+    stamp_tolerance_s: float = _p(0.05, "A scan or loop candidate belongs to the keyframe within "
+                                  "this time of its stamp.", gt=0.0)
 
 
 @dataclass(frozen=True)
@@ -167,6 +200,36 @@ class PoseGraphConfig:
     information_threshold: float = _p(0.0, "Reject loops whose information-diagonal L2 norm "
                                       "is below this; 0 = automatic.", ge=0.0)
     max_iterations: int = _p(100, "Levenberg-Marquardt iterations.", ge=1, le=100000)
+    loop_inlier_radius_m: float = _p(15.0, "Consistency scale of a geotag loop: a loop whose "
+                                     "residual (normalised by its predicted uncertainty) is "
+                                     "beyond this is an outlier for every rejection method.",
+                                     gt=0.0)
+    loop_use_altitude: bool = _p(False, "Loops constrain height too; false: horizontal only "
+                                 "(GNSS altitude is poor, odometry height is good).")
+    loop_chi2_probability: float = _p(0.99, "Relative-pose loops (g2o graphs): chi-square "
+                                      "probability of the inlier gate.", gt=0.0, lt=1.0)
+    loop_kernel: str = _p("huber", "Robust kernel of loop factors while testing them.",
+                          choices=("huber", "cauchy", "none"))
+    loop_rot_sigma: float = _p(0.5, "Rotation sigma (rad) of full-pose loops (geotag yaw "
+                               "known and loop_position_only false).", gt=0.0)
+    loop_top_k: int = _p(1, "Matches per query turned into loops (rank below this).",
+                         ge=1, le=1000)
+    max_descriptor_distance: float = _p(0.0, "Descriptor-distance gate before the graph: "
+                                        "loops with a larger distance are rejected; 0 = off.",
+                                        ge=0.0)
+    rejection_rounds: int = _p(5, "Rounds of optimise / test / re-select loops.", ge=1, le=100)
+    anchor_sigma_m: float = _p(1000.0, "Position sigma of the weak prior on the first "
+                               "keyframe (fixes the gauge before any loop).", gt=0.0)
+    anchor_rot_sigma: float = _p(3.0, "Rotation sigma (rad) of that prior.", gt=0.0)
+    pcm_drift: float = _p(0.05, "PCM: odometry drift allowed per metre travelled between "
+                          "two loops' keyframes.", ge=0.0)
+    online_check_every: int = _p(10, "Online: rerun the rejection every this many keyframes "
+                                 "(and whenever loops are pending).", ge=1)
+    online_min_loops: int = _p(3, "Online: loops held before the first (bootstrap) solve.",
+                               ge=1)
+    online_max_checks: int = _p(10, "Online: most loops re-tested per scheduled run (bounds "
+                                "the cost per keyframe).", ge=0)
+    isam_relinearize_skip: int = _p(10, "iSAM2 relinearisation interval (updates).", ge=1)
 
 
 @dataclass(frozen=True)
@@ -180,6 +243,218 @@ class NodesConfig:
     reliable: bool = _p(True, "Publish reliably (a best-effort subscriber still matches).")
     publish_tf: bool = _p(True, "Also broadcast map -> odom on /tf when tf2_ros is present.")
     diagnostics_period_s: float = _p(1.0, "Period of /diagnostics status.", gt=0.0)
+    points_sensor_qos: bool = _p(True, "Subscribe to points with the sensor-data profile (best "
+                                 "effort, matches any publisher); false = reliable.")
+    odom_sensor_qos: bool = _p(False, "Subscribe to odom best effort (for a best-effort "
+                               "odometry publisher); false = reliability of nodes.reliable.")
+    max_points: int = _p(2000000, "Clouds with more points are dropped before decoding.",
+                         ge=1)
+    pending_scans: int = _p(20, "Scans held while waiting for the odometry at their stamp.",
+                            ge=1, le=1000)
+    pending_candidates: int = _p(20, "Loop-candidate messages held while waiting for the "
+                                 "odometry at their stamp.", ge=1, le=10000)
+    graph_path: str = _p("", "Pose-graph file: reloaded at start when it exists, written by the "
+                         "lc2/save_graph service and at shutdown; '' = no persistence.")
+    path_period_s: float = _p(1.0, "lc2/path (all corrected keyframes) is published at most "
+                              "this often, and after every loop update.", gt=0.0)
+    camera_queries: bool = _p(False, "The encoder node also encodes camera/disparity images "
+                              "(camera queries).")
+    log_throttle_s: float = _p(10.0, "Each kind of problem is logged at most once per this "
+                               "period (with a count of the suppressed ones).", gt=0.0)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Two-phase encoder training (paper section III-C): GeM + contrastive, NetVLAD + triplet."""
+
+    seed: int = _p(0, "Seed of weights, sampling and augmentation (reproducible runs).", ge=0)
+    sessions: list[str] = _p([], "Sessions trained on; empty = every session of the dataset.")
+    max_x_m: float = _p(0.0, "Only places with map x below this are trained on (a spatial "
+                        "hold-out); 0 = no limit.")
+    psi_range_m: float = _p(30.0, "Maximum effective range of a sensor's interest area for psi.",
+                            gt=0.0)
+    tau: float = _p(0.5, "Contrastive-loss margin tau (the paper's 0.5).", gt=0.0)
+    scale_aug: float = _p(0.2, "Disparity scale augmentation r: factor in [1-r, 1+r].",
+                          ge=0.0, lt=1.0)
+    fov_crops: int = _p(8, "FoV crops of the range panorama (the paper's eight).", ge=1, le=64)
+    phase1_epochs: int = _p(3, "Phase-1 (GeM, contrastive) epochs.", ge=0)
+    phase1_places: int = _p(8, "Places per phase-1 batch (each with its neighbours).", ge=2)
+    phase1_lr: float = _p(1e-3, "Phase-1 Adam learning rate.", gt=0.0)
+    phase2_epochs: int = _p(3, "Phase-2 (NetVLAD, triplet) epochs.", ge=0)
+    phase2_batch: int = _p(8, "Triplets per phase-2 batch.", ge=1)
+    phase2_lr: float = _p(1e-4, "Phase-2 Adam learning rate.", gt=0.0)
+    margin: float = _p(0.1, "Triplet margin m (the paper's 0.1).", gt=0.0)
+    positive_m: float = _p(10.0, "Positives lie within this distance.", gt=0.0)
+    negative_m: float = _p(25.0, "Negatives lie beyond this distance.", gt=0.0)
+    negatives: int = _p(5, "Hard negatives per triplet (from cached descriptors).", ge=1)
+    kmeans_samples: int = _p(20000, "Local features sampled for the NetVLAD k-means.", ge=16)
+    vlad_alpha_scale: float = _p(0.1, "Scale of the NetVLAD soft-assignment sharpness at "
+                                 "initialisation (1 = the NetVLAD paper's, nearly hard).", gt=0.0)
+    steps_per_epoch: int = _p(0, "Batches per epoch; 0 = one pass over the places.", ge=0)
+    max_places: int = _p(0, "Use at most this many places per session; 0 = all.", ge=0)
+    weight_decay: float = _p(1e-4, "Adam weight decay.", ge=0.0)
+    threads: int = _p(2, "CPU threads for training; 0 = torch's default.", ge=0, le=1024)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Place-recognition evaluation (lc2 eval recall)."""
+
+    thresholds_m: list[float] = _p([10.0, 25.0], "Ground-truth distance thresholds, metres.")
+    max_n: int = _p(25, "Longest recall@N curve.", ge=1, le=10000)
+    batch_size: int = _p(32, "Images encoded per batch.", ge=1, le=4096)
+    query_crops: int = _p(8, "FoV crops per LiDAR panorama (yaws 360/n apart from the camera's): "
+                          "a 3D view meets another view through its best crop; 1 = only the "
+                          "crop at the camera yaw.", ge=1, le=64)
+
+
+@dataclass(frozen=True)
+class BagsConfig:
+    """Bag tools: lc2 replay and lc2 record."""
+
+    replay_rate: float = _p(1.0, "Replay speed factor; 0 = as fast as possible.", ge=0.0)
+    qos_depth: int = _p(100, "History depth of replay publishers; 0 = keep all.",
+                        ge=0, le=1000000)
+    reliable: bool = _p(True, "Replay publishers and record subscriptions are reliable.")
+    clock_hz: float = _p(100.0, "Rate of /clock (bag time) while replaying with --clock.",
+                         gt=0.0, le=10000.0)
+    ack_timeout_s: float = _p(1.0, "Replay waits up to this long for subscribers to acknowledge "
+                              "after every qos_depth messages on a topic.", ge=0.0)
+    wait_subscribers_s: float = _p(0.0, "Before replaying, wait up to this long for a "
+                                   "subscriber on every topic; 0 = do not wait.", ge=0.0)
+    discovery_period_s: float = _p(0.5, "Record: how often the graph is polled for the "
+                                   "requested topics.", gt=0.0)
+    record_qos_depth: int = _p(0, "History depth of record subscriptions; 0 = keep all, so a "
+                               "burst is never overwritten before it is written.",
+                               ge=0, le=1000000)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Synthetic town and sessions (lc2 sim): world, trajectories, LiDAR, odometry, GNSS."""
+
+    seed: int = _p(0, "Seed of the town and every session (same seed -> identical data).",
+                   ge=0)
+    sessions: list[str] = _p(["day1", "day2", "night"],
+                             "Sessions to drive; a name containing 'night' is a night session.")
+    database_session: str = _p("day2", "The database session (drives the reference route).")
+    blocks_x: int = _p(5, "Town size: blocks east-west.", ge=1, le=64)
+    blocks_y: int = _p(5, "Town size: blocks north-south.", ge=1, le=64)
+    block_min_m: float = _p(45.0, "Smallest block side, metres.", gt=10.0)
+    block_max_m: float = _p(80.0, "Largest block side, metres.", gt=10.0)
+    street_width_m: float = _p(12.0, "Street width between blocks (curb to curb), metres.",
+                               ge=6.0)
+    open_block_fraction: float = _p(0.15, "Fraction of blocks that are parks / open lots.",
+                                    ge=0.0, le=1.0)
+    route_length_m: float = _p(1000.0, "Length driven by each session, metres.", gt=0.0)
+    trajectory_file: str = _p("", "Drive this TUM / KITTI trajectory's shape instead of a "
+                              "street loop (the town is carved around it); '' = street loop.")
+    trajectory_format: str = _p("auto", "Format of trajectory_file (auto: .tum/.txt with 8 "
+                                "columns = TUM, 12 = KITTI).", choices=("auto", "tum", "kitti"))
+    scan_spacing_m: float = _p(1.0, "Travelled distance between LiDAR scans (used when "
+                               "scan_rate_hz is 0).", gt=0.0)
+    scan_rate_hz: float = _p(0.0, "Fixed scan rate (real sensors: 10); 0 = one scan per "
+                             "scan_spacing_m.", ge=0.0, le=100.0)
+    image_spacing_m: float = _p(5.0, "Travelled distance between camera images.", gt=0.0)
+    speed_mps: float = _p(6.0, "Mean driving speed.", gt=0.0, le=40.0)
+    lane_offset_m: float = _p(1.5, "Largest lateral offset of a session from the street "
+                              "centre line.", ge=0.0, le=3.0)
+    reverse_fraction: float = _p(0.3, "Query sessions drive this fraction of their length "
+                                 "back the other way after a U-turn.", ge=0.0, le=0.9)
+    car_presence: float = _p(0.75, "Probability a parking slot holds a car in a session.",
+                             ge=0.0, le=1.0)
+    car_shift_m: float = _p(1.0, "Parked cars move by up to this between sessions.", ge=0.0)
+    sensor_height_m: float = _p(1.8, "LiDAR height above the road.", gt=0.0)
+    camera_scale: float = _p(0.5, "Rendered images are camera.width/height x this (0.5: "
+                             "320 x 256; the encoder sees 64 x 256).", gt=0.0, le=1.0)
+    camera_max_depth_m: float = _p(150.0, "Beyond this the camera sees sky (depth 0).", gt=0.0)
+    lidar_range_noise_m: float = _p(0.02, "LiDAR range noise sigma.", ge=0.0)
+    lidar_dropout: float = _p(0.01, "LiDAR random dropout probability per return.",
+                              ge=0.0, le=1.0)
+    lidar_grazing_cos: float = _p(0.12, "Returns at incidence cosines below this drop out "
+                                  "increasingly (grazing angles).", ge=0.0, lt=1.0)
+    lidar_min_signal: float = _p(0.004, "Returns weaker than this (reflectivity x cos / "
+                                 "(range / max_range)^2 scale) are lost: far, dark surfaces.",
+                                 ge=0.0)
+    odom_yaw_drift_deg: float = _p(0.05, "Odometry yaw random walk, degrees per sqrt(metre).",
+                                   ge=0.0)
+    odom_yaw_bias_deg_per_m: float = _p(0.005, "Odometry yaw-rate bias sigma, degrees per "
+                                        "metre.", ge=0.0)
+    odom_scale_bias: float = _p(0.01, "Odometry translation-scale bias sigma (1 = 100 %).",
+                                ge=0.0, lt=0.5)
+    odom_scale_drift: float = _p(0.001, "Odometry scale random walk per sqrt(metre).",
+                                 ge=0.0)
+    odom_heading_error_deg: float = _p(0.0, "Initial heading error of the odometry frame "
+                                       "(the paper's setting: 30).", ge=-180.0, le=180.0)
+    gnss_sigma_m: float = _p(2.0, "GNSS geotag horizontal noise sigma (vertical x 1.5).",
+                             ge=0.0)
+    gnss_outlier_fraction: float = _p(0.03, "Fraction of geotags that are outliers.",
+                                      ge=0.0, le=1.0)
+    gnss_outlier_sigma_m: float = _p(20.0, "Horizontal sigma of outlier geotags.", ge=0.0)
+    gnss_yaw_sigma_deg: float = _p(2.0, "Noise of the geotag heading.", ge=0.0)
+    origin_lat: float = _p(36.3725, "Geodetic origin of the map frame: latitude (KAIST).",
+                           ge=-90.0, le=90.0)
+    origin_lon: float = _p(127.3622, "Geodetic origin: longitude.", ge=-180.0, le=180.0)
+    origin_alt: float = _p(60.0, "Geodetic origin: ellipsoidal height, metres.")
+    start_stamp: float = _p(1700000000.0, "Time of the first scan of the first session; later "
+                            "sessions start an hour apart.", ge=0.0)
+    write_bags: bool = _p(True, "Write a rosbag2 (mcap) per session.")
+    write_png: bool = _p(True, "Write the overview PNG and example pairs.")
+    examples: int = _p(4, "Example pairs (range image beside disparity) in the PNG.", ge=0,
+                       le=32)
+    workers: int = _p(0, "Processes rendering sessions in parallel; 0 = one per CPU (at most "
+                      "one per session). The data do not depend on it.", ge=0, le=256)
+
+
+@dataclass(frozen=True)
+class SimMonoConfig:
+    """Monocular-depth error model of the simulated camera (disparity = a network's guess)."""
+
+    scale_log_range: float = _p(0.3, "Per-image unknown scale: exp(U(-r, r)) (0.3: x0.74..1.35).",
+                                ge=0.0, le=3.0)
+    day_noise: float = _p(0.06, "Day: per-pixel log-depth noise sigma.", ge=0.0)
+    night_noise: float = _p(0.15, "Night: per-pixel log-depth noise sigma.", ge=0.0)
+    day_distortion: float = _p(0.1, "Day: amplitude of the smooth low-frequency log-depth "
+                               "distortion.", ge=0.0)
+    night_distortion: float = _p(0.25, "Night: smooth distortion amplitude.", ge=0.0)
+    day_gamma: float = _p(0.1, "Day: depth-compression exponent spread (depth^(1-g), g in "
+                          "[0, this]): far things look nearer.", ge=0.0, lt=1.0)
+    night_gamma: float = _p(0.15, "Night: depth-compression exponent spread.", ge=0.0, lt=1.0)
+    day_blur: float = _p(0.006, "Day: edge blur sigma as a fraction of the image width.",
+                         ge=0.0)
+    night_blur: float = _p(0.015, "Night: edge blur sigma (fraction of width).", ge=0.0)
+    edge_shift: float = _p(0.006, "Displacement of depth edges (fraction of width; x2 at "
+                           "night).", ge=0.0)
+    thin_structure: float = _p(0.012, "Structures thinner than this fraction of the width "
+                               "vanish into the background.", ge=0.0)
+    night_dropout: float = _p(0.08, "Night: fraction of the image lost in dark blobs "
+                              "(invalid).", ge=0.0, le=1.0)
+    night_far_noise: float = _p(0.25, "Night: extra log-depth noise far away (scaled by "
+                                "depth / 50 m): unlit distance.", ge=0.0)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """``make demo`` / ``python -m lc2_core.demo`` and the run reports (lc2 offline)."""
+
+    cache_dir: str = _p("cache", "Generated town and database are cached here (relative to the "
+                        "working directory), keyed by their config and code version.")
+    out_dir: str = _p("out/demo", "Where the demo writes its report, plots and recordings.")
+    query_session: str = _p("night", "Session replayed through the live nodes.")
+    route_length_m: float = _p(600.0, "Length of the demo's drives through the town "
+                               "(replaces sim.route_length_m for the demo; 0 keeps it).",
+                               ge=0.0)
+    replay_rate: float = _p(3.0, "Replay speed of the query session (x recorded speed); "
+                            "the report shows what the nodes received and dropped.",
+                            gt=0.0, le=100.0)
+    drain_timeout_s: float = _p(120.0, "After the replay, wait up to this long for the nodes "
+                                "to finish the queued messages.", gt=0.0)
+    start_timeout_s: float = _p(120.0, "Wait up to this long for the nodes to come up.",
+                                gt=0.0)
+    loop_true_m: float = _p(10.0, "Reports: a loop is true when the keyframe's ground-truth "
+                            "position lies within this distance of the matched geotag.", gt=0.0)
+    recall: bool = _p(True, "Also run lc2 eval recall (database vs query session) for the "
+                      "recall@N plot.")
 
 
 @dataclass(frozen=True)
@@ -196,6 +471,12 @@ class Config:
     keyframe: KeyframeConfig = field(default_factory=KeyframeConfig)
     pose_graph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     nodes: NodesConfig = field(default_factory=NodesConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    bags: BagsConfig = field(default_factory=BagsConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    sim_mono: SimMonoConfig = field(default_factory=SimMonoConfig)
+    demo: DemoConfig = field(default_factory=DemoConfig)
 
 
 def default_config_path() -> Path:

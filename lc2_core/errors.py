@@ -8,10 +8,15 @@ users can tell a bad config from a bad point cloud.
 from __future__ import annotations
 
 __all__ = [
+    "BagError",
     "ConfigError",
+    "DatasetError",
     "Lc2Error",
     "MessageError",
+    "OfflineError",
     "ProjectionError",
+    "SimError",
+    "StampError",
     "TrajectoryError",
 ]
 
@@ -37,3 +42,33 @@ class ProjectionError(Lc2Error, ValueError):
 
 class TrajectoryError(Lc2Error, ValueError):
     """A trajectory file or pose array is malformed."""
+
+
+class StampError(Lc2Error, ValueError):
+    """A timestamped input is out of order or implausible (odometry going backwards, jumping).
+
+    Attributes:
+        reason: short machine-readable kind (``stamp_backwards``, ``stamp_jump``,
+            ``odom_jump``, ``no_keyframe``), used by the nodes to count drops by reason.
+    """
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+class BagError(Lc2Error, ValueError):
+    """A rosbag2 cannot be read or written (missing files, bad metadata, unknown topic)."""
+
+
+class DatasetError(Lc2Error, ValueError):
+    """A dataset folder (``dataset.json`` and session arrays) is missing or inconsistent."""
+
+
+class SimError(Lc2Error, ValueError):
+    """The simulator cannot build the requested town, session or sensor output."""
+
+
+class OfflineError(Lc2Error, ValueError):
+    """The offline pipeline or the demo cannot run: unusable input, output folder, or a step
+    that failed (the message names the file, topic or command)."""

@@ -16,6 +16,14 @@ __all__ = ["COMMANDS", "build_parser", "main"]
 COMMANDS: dict[str, str] = {
     "config": "lc2_core.cli.config_cmd",
     "project": "lc2_core.cli.project_cmd",
+    "sim": "lc2_core.cli.sim_cmd",
+    "train": "lc2_core.cli.train_cmd",
+    "eval": "lc2_core.cli.eval_cmd",
+    "db": "lc2_core.cli.db_cmd",
+    "launch": "lc2_ros.cli_launch",
+    "replay": "lc2_ros.cli_replay",
+    "record": "lc2_ros.cli_record",
+    "offline": "lc2_core.cli.offline_cmd",
 }
 
 log = logging.getLogger("lc2")

@@ -1,0 +1,268 @@
+"""Node-suite speed: per-node latency at 10 Hz, end-to-end latency, highest sustained rate.
+
+The four nodes run in one process on a multi-threaded executor (the in-process launcher's
+set-up) with the shipped light model (``model.inference`` auto: the fastest path within
+tolerance) and a 1000-entry database built by it. A publisher replays a synthetic street
+drive at ``speed`` (10 m/s): 64 x 1024 scans (the z-buffered returns of a street of random
+buildings, ~45k points, 0.5 MB) plus odometry at the same stamps; keyframes every 1 m,
+queries every 5 m (2 Hz at 10 m/s, whatever the scan rate).
+
+Reported:
+
+* ``latency_10hz``: per node, p50 / p95 of its callbacks' processing time (diagnostics'
+  ``latency_ms``) at 10 Hz;
+* ``e2e_10hz``: per query, from publishing its scan to (a) the pose graph having integrated
+  its loop and published ``lc2/global_pose`` (``loop_ms``), and (b) the first
+  ``lc2/odom_corrected`` after that (``corrected_odom_ms``; includes waiting for the next
+  odometry message, up to one period);
+* ``sustained``: for each tried scan rate, whether every scan was received and every query
+  went through the whole pipeline; ``max_sustained_hz`` is the highest rate that did.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lc2_core.config import Config, render_yaml
+from lc2_core.geometry import yaw_matrix
+from lc2_core.projection import project
+from lc2_core.sensors import preset
+
+__all__ = ["run"]
+
+S = 1_000_000_000
+
+
+def _street(seed: int = 0, length: float = 400.0) -> np.ndarray:
+    """Points on box buildings along a road in +x, plus the ground."""
+    rng = np.random.default_rng(seed)
+    parts, s = [], 0.0
+    while s < length:
+        for side in (-1, 1):
+            w, d, h = rng.uniform(2, 7), rng.uniform(2, 6), rng.uniform(2, 12)
+            cx, cy = s + rng.uniform(-1, 1), side * rng.uniform(7, 14)
+            n = int(40 * (w * h + d * h))
+            u, v, f = rng.random(n), rng.random(n) * h, rng.integers(0, 4, n)
+            x = np.where(f < 2, cx - w / 2 + u * w, np.where(f == 2, cx - w / 2, cx + w / 2))
+            y = np.where(f < 2, np.where(f == 0, cy - d / 2, cy + d / 2), cy - d / 2 + u * d)
+            parts.append(np.stack([x, y, v], 1))
+        s += rng.uniform(3, 6)
+    ground = np.stack([rng.uniform(-10, length + 10, 150000), rng.uniform(-15, 15, 150000),
+                       np.zeros(150000)], 1)
+    return np.concatenate([*parts, ground]).astype(np.float32)
+
+
+def _scans(world: np.ndarray, poses: list[np.ndarray]) -> list[np.ndarray]:
+    """Sensor-like scans: the nearest return per 64 x 1024 pixel within 60 m."""
+    lidar = preset("os1-64")
+    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+    out = []
+    for pose in poses:
+        rel = world - pose[:3, 3].astype(np.float32)
+        local = rel[np.einsum("ij,ij->i", rel, rel) < 3600.0] @ pose[:3, :3].astype(np.float32)
+        img = project(local, lidar)
+        pts = local[img.index[img.valid]]
+        arr = np.zeros(len(pts), dtype)
+        arr["x"], arr["y"], arr["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+        out.append(arr)
+    return out
+
+
+def _setup(root: Path) -> Path:
+    """Params file: shipped model, a 1000-entry database, queries every 5 m."""
+    from lc2_core.database import EncoderInfo, PartData, create_database
+    from lc2_core.model import load_model
+
+    cfg = Config()
+    cfg = dataclasses.replace(
+        cfg, model=dataclasses.replace(cfg.model, threads=1),
+        keyframe=dataclasses.replace(cfg.keyframe, distance_m=1.0, query_distance_m=5.0,
+                                     max_gap_s=0.0),
+        nodes=dataclasses.replace(cfg.nodes, points_sensor_qos=False, qos_depth=100))
+    model = load_model(None, dataclasses.replace(cfg.model, inference="eager"))
+    rng = np.random.default_rng(0)
+    n = 1000
+    disp = rng.uniform(0.05, 1.0, (n, *model.input_shape)).astype(np.float32)
+    desc = model.disparity_encoder.encode(disp, batch_size=100)
+    geo = np.full((n, 8), np.nan)
+    geo[:, 4] = np.arange(n) * 0.4
+    geo[:, 5:7] = 0.0
+    create_database(root / "db", PartData("bench", "random", desc, geo,
+                                          [f"b{i}" for i in range(n)]),
+                    EncoderInfo.of(model, "disparity"), None)
+    cfg = dataclasses.replace(cfg, database=dataclasses.replace(cfg.database,
+                                                                path=str(root / "db")))
+    params = root / "params.yaml"
+    params.write_text(render_yaml(cfg))
+    return params
+
+
+class _Rig:
+    """The four nodes plus a probe node, spun by a background multi-threaded executor."""
+
+    def __init__(self, params: Path) -> None:
+        import rclpy
+        from nav_msgs.msg import Odometry
+        from rclpy.context import Context
+        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.node import Node
+        from sensor_msgs.msg import Image, PointCloud2
+        from visualization_msgs.msg import MarkerArray
+
+        from lc2_ros.launcher import create_nodes, ros_arguments
+
+        self.ctx = Context()
+        rclpy.init(args=["bench", *ros_arguments(params)], context=self.ctx)
+        self.nodes = {n.get_name(): n for n in create_nodes(self.ctx)}
+        self.probe = Node("bench_probe", context=self.ctx)
+        self.executor = MultiThreadedExecutor(num_threads=6, context=self.ctx)
+        for node in [*self.nodes.values(), self.probe]:
+            self.executor.add_node(node)
+        self.lock = threading.Lock()
+        self.loops: dict[int, float] = {}
+        self.corrected: list[tuple[float, int]] = []
+        self.candidates: list[int] = []
+        qos = 200
+        self.probe.create_subscription(MarkerArray, "lc2/loops", self._on_loops, qos)
+        self.probe.create_subscription(Odometry, "lc2/odom_corrected", self._on_odom, qos)
+        self.probe.create_subscription(PointCloud2, "lc2/loop_candidates",
+                                       lambda m: self.candidates.append(m.header.stamp.sec), qos)
+        self.probe.create_subscription(Image, "lc2/range_image", lambda m: None, qos)
+        self.pub_pc = self.probe.create_publisher(PointCloud2, "points", qos)
+        self.pub_od = self.probe.create_publisher(Odometry, "odom", qos)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+        end = time.monotonic() + 10
+        while time.monotonic() < end and (self.pub_pc.get_subscription_count() < 1
+                                          or self.pub_od.get_subscription_count() < 2):
+            time.sleep(0.05)
+
+    def _on_loops(self, msg: Any) -> None:
+        now = time.perf_counter()
+        if msg.markers:
+            from lc2_core.msgs import stamp_to_ns
+
+            stamp = max(stamp_to_ns(m.header.stamp) for m in msg.markers)
+            with self.lock:
+                self.loops.setdefault(stamp, now)
+
+    def _on_odom(self, msg: Any) -> None:
+        from lc2_core.msgs import stamp_to_ns
+
+        with self.lock:
+            self.corrected.append((time.perf_counter(), stamp_to_ns(msg.header.stamp)))
+
+    def drive(self, scans: list[np.ndarray], poses: list[np.ndarray], rate_hz: float,
+              t0_ns: int) -> dict[int, float]:
+        """Publish scans + odometry at ``rate_hz``; returns publish time per stamp."""
+        from lc2_ros.conversions import array_to_cloud, make_header, matrix_to_odometry
+
+        sent: dict[int, float] = {}
+        period = 1.0 / rate_hz
+        start = time.perf_counter()
+        for i, (scan, pose) in enumerate(zip(scans, poses, strict=True)):
+            while time.perf_counter() < start + i * period:
+                time.sleep(0.0005)
+            stamp = t0_ns + int(i * period * S)
+            cloud = array_to_cloud(scan, make_header(stamp, "os_lidar"))
+            sent[stamp] = time.perf_counter()
+            self.pub_pc.publish(cloud)
+            self.pub_od.publish(matrix_to_odometry(pose, make_header(stamp, "odom"),
+                                                   "base_link"))
+        return sent
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=2.0)
+        for node in self.nodes.values():
+            node.destroy_node()
+        self.probe.destroy_node()
+        self.ctx.try_shutdown()
+
+
+def _reset_stats(rig: _Rig) -> None:
+    for node in rig.nodes.values():
+        node.diag.reset_latency()
+
+
+def run(rates: tuple[float, ...] = (10.0, 20.0, 40.0, 80.0), seconds: float = 8.0,
+        speed: float = 10.0) -> dict[str, Any]:
+    """Latency at 10 Hz and the highest sustained scan rate (see the module docstring)."""
+    world = _street()
+    results: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        params = _setup(Path(tmp))
+        t_setup = time.perf_counter()
+        rig = _Rig(params)
+        results["startup_s"] = round(time.perf_counter() - t_setup, 2)
+        enc = rig.nodes["encoder_node"].stage.model.range_encoder
+        # the path 'auto' picked at warm-up (the encoder keeps it per batch shape)
+        results["inference_path"] = next(iter(enc._paths.values()), enc.inference)
+        try:
+            sustained = {}
+            t0 = 10_000 * S
+            for rate in rates:
+                n = int(rate * seconds)
+                step = speed / rate  # the same speed at every rate: queries at speed / 5 m
+                drive = [yaw_matrix(0.0, (5.0 + i * step, 1.0, 1.8)) for i in range(n)]
+                scans = _scans(world, drive)
+                _reset_stats(rig)
+                before = {k: dict(v.diag.snapshot()["inputs"]) for k, v in rig.nodes.items()}
+                before_drops = {k: dict(v.diag.snapshot()["drops"])
+                                for k, v in rig.nodes.items()}
+                cand_before = len(rig.candidates)
+                sent = rig.drive(scans, drive, rate, t0)
+                time.sleep(3.0)
+                ri = rig.nodes["range_image_node"]
+                got = ri.diag.snapshot()["inputs"].get("points", 0) - before[
+                    "range_image_node"].get("points", 0)
+                queries = len({int(np.floor(i * step / 5.0 + 1e-9)) for i in range(n)})
+                through = len(rig.candidates) - cand_before
+                drops = {k: {r: c - before_drops[k].get(r, 0)
+                             for r, c in v.diag.snapshot()["drops"].items()
+                             if c > before_drops[k].get(r, 0)}
+                         for k, v in rig.nodes.items()}
+                sustained[str(rate)] = {"scans": n, "received": got, "queries": queries,
+                                        "candidates": through,
+                                        "drops": {k: v for k, v in drops.items() if v},
+                                        "ok": bool(got == n and through == queries)}
+                if rate == 10.0:
+                    results["latency_10hz"] = {
+                        name: node.diag.snapshot()["latency_ms"]
+                        for name, node in rig.nodes.items()}
+                    results["e2e_10hz"] = _e2e(rig, sent)
+                t0 += int((n + 100) * S)
+            results["sustained"] = sustained
+            ok = [float(r) for r, v in sustained.items() if v["ok"]]
+            results["max_sustained_hz"] = max(ok) if ok else 0.0
+        finally:
+            rig.close()
+    return results
+
+
+def _e2e(rig: _Rig, sent: dict[int, float]) -> dict[str, Any]:
+    """Scan publish -> loop integrated, and -> the next corrected odometry."""
+    loop_ms, odom_ms = [], []
+    with rig.lock:
+        loops = dict(rig.loops)
+        corrected = list(rig.corrected)
+    for stamp, t_loop in loops.items():
+        if stamp not in sent:
+            continue
+        loop_ms.append((t_loop - sent[stamp]) * 1e3)
+        after = [t for t, _ in corrected if t >= t_loop]
+        if after:
+            odom_ms.append((min(after) - sent[stamp]) * 1e3)
+
+    def stats(v: list[float]) -> dict[str, float]:
+        a = np.asarray(v)
+        return ({"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)),
+                 "n": int(a.size)} if a.size else {"n": 0})
+
+    return {"loop_ms": stats(loop_ms), "corrected_odom_ms": stats(odom_ms)}

@@ -1,0 +1,110 @@
+"""Pose-graph speed: online iSAM2 cost per keyframe and batch LM + rejection time.
+
+A synthetic drive of laps around a 250 x 150 m block (1 m keyframes, yaw drift 0.02 deg per
+keyframe), a geotag loop every 5th keyframe (the query spacing) of which 30 % are false
+(40-120 m off). The online graph is fed keyframe by keyframe to 10k; the cost of
+``add_keyframe`` (+ ``add_loop`` at query keyframes, + the scheduled re-check) is
+reported around 1k, 5k and 10k keyframes (the 500 keyframes before each). The batch
+information solve (LM, marginals, rejection rounds) runs on the first 1k and 5k keyframes
+and, warm-started from the online estimate, on all 10k.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from lc2_core.config import PoseGraphConfig
+from lc2_core.geometry import se3_inverse, yaw_matrix
+from lc2_core.posegraph import (
+    GeotagLoop,
+    LoopCandidate,
+    OnlinePoseGraph,
+    build_geotag_graph,
+    solve,
+)
+from lc2_core.posegraph.graph import keyframe_key
+
+__all__ = ["drive", "run"]
+
+
+def drive(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, list[LoopCandidate],
+                                          np.ndarray]:
+    """Ground truth, odometry, loop candidates and their truth for an ``n``-keyframe drive."""
+    rng = np.random.default_rng(seed)
+    corners = np.array([[0, 0], [250, 0], [250, 150], [0, 150]], dtype=float)
+    perim = np.r_[0, np.cumsum(np.linalg.norm(np.roll(corners, -1, 0) - corners, axis=1))]
+    s = np.arange(n, dtype=float) % perim[-1]
+    seg = np.searchsorted(perim, s, side="right") - 1
+    a, b = corners[seg], np.roll(corners, -1, 0)[seg]
+    frac = (s - perim[seg]) / (perim[seg + 1] - perim[seg])
+    xy = a + (b - a) * frac[:, None]
+    yaw = np.arctan2(*(b - a).T[::-1])
+    gt = np.stack([yaw_matrix(y, (p[0], p[1], 0.0)) for y, p in zip(yaw, xy, strict=True)])
+    rel = se3_inverse(gt[:-1]) @ gt[1:]
+    odom = [gt[0]]
+    for r in rel:
+        odom.append(odom[-1] @ yaw_matrix(np.radians(0.02 + rng.normal(0, 0.05))) @ r)
+    cands, truth = [], []
+    for i in range(2, n, 5):
+        p = gt[i, :3, 3] + np.r_[rng.normal(0, 2.0, 2), 0.0]
+        false = rng.random() < 0.3
+        if false:
+            ang = rng.uniform(0, 2 * np.pi)
+            p = p + rng.uniform(40, 120) * np.array([np.cos(ang), np.sin(ang), 0.0])
+        cands.append(LoopCandidate(float(i), i, i, *p))
+        truth.append(not false)
+    return gt, np.stack(odom), cands, np.asarray(truth)
+
+
+def _stats(ms: np.ndarray) -> dict[str, float]:
+    return {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
+            "max_ms": float(ms.max())}
+
+
+def run(sizes: tuple[int, ...] = (1000, 5000, 10000)) -> dict[str, Any]:
+    """Online per-keyframe cost and batch solve time at each size."""
+    cfg = PoseGraphConfig()
+    n = max(sizes)
+    gt, odom, cands, truth = drive(n)
+    og = OnlinePoseGraph(cfg)
+    per_kf = np.zeros(n)
+    ci = 0
+    for i in range(n):
+        t0 = time.perf_counter()
+        og.add_keyframe(float(i), odom[i])
+        while ci < len(cands) and cands[ci].query_index == i:
+            og.add_loop(cands[ci])
+            ci += 1
+        per_kf[i] = (time.perf_counter() - t0) * 1e3
+    out: dict[str, Any] = {"keyframes": n, "loops": len(cands),
+                           "false_fraction": float(1 - truth.mean())}
+    status = np.array([r.status == 1 for r in og.loops])
+    out["online_precision"] = float((status & truth).sum() / max(1, status.sum()))
+    out["online_recall"] = float((status & truth).sum() / truth.sum())
+    for size in sizes:
+        window = per_kf[max(0, size - 500):size]
+        out[f"online_update_{size}"] = _stats(window)
+    estimate = og.poses()
+    for size in sizes:
+        m = sum(1 for c in cands if c.query_index < size)
+        loops = [GeotagLoop(c.query_index, c.db_index, c.xyz) for c in cands[:m]]
+        lg = build_geotag_graph(odom[:size], loops, cfg)
+        warm = size == max(sizes) and size > 5000
+        if warm:  # warm start from the online estimate (LM from odometry is slow here)
+            for k in range(size):
+                lg.initial.update(keyframe_key(k), gtsam.Pose3(estimate[k]))
+        t0 = time.perf_counter()
+        res = solve(lg, cfg, "information")
+        acc = res.accepted
+        out[f"batch_{size}"] = {
+            "seconds": time.perf_counter() - t0, "rounds": res.rounds, "warm_start": warm,
+            "precision": float((acc & truth[:m]).sum() / max(1, acc.sum())),
+            "recall": float((acc & truth[:m]).sum() / truth[:m].sum()),
+            "ate_rmse_m": float(np.sqrt(np.mean(np.sum(
+                (res.poses[:, :3, 3] - gt[:size, :3, 3]) ** 2, 1)))),
+        }
+    return out

@@ -1,0 +1,44 @@
+"""ROS 2 launch file for full installs: ``ros2 launch lc2 lc2.launch.py``.
+
+Starts the same four nodes as ``lc2 launch --processes`` with the same parameters file (the
+shipped ``config/lc2.yaml`` unless ``params_file:=...``). Arguments: ``params_file``,
+``namespace``, ``use_sim_time`` (for a replayed /clock), ``points_topic`` and
+``odom_topic`` (remaps of the two inputs).
+"""
+
+from __future__ import annotations
+
+from launch.actions import DeclareLaunchArgument
+from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+from launch_ros.actions import Node
+from launch_ros.descriptions import ParameterValue
+from launch_ros.substitutions import FindPackageShare
+
+from launch import LaunchDescription
+
+NODES = ("range_image_node", "encoder_node", "retrieval_node", "pose_graph_node")
+
+
+def generate_launch_description() -> LaunchDescription:
+    """The four lc2 nodes, each with the parameters file and the input remaps."""
+    default_params = PathJoinSubstitution([FindPackageShare("lc2"), "config", "lc2.yaml"])
+    arguments = [
+        DeclareLaunchArgument("params_file", default_value=default_params,
+                              description="ROS parameters file for every lc2 node"),
+        DeclareLaunchArgument("namespace", default_value="", description="node namespace"),
+        DeclareLaunchArgument("use_sim_time", default_value="false",
+                              description="use /clock (bag replay)"),
+        DeclareLaunchArgument("points_topic", default_value="points",
+                              description="LiDAR PointCloud2 topic"),
+        DeclareLaunchArgument("odom_topic", default_value="odom",
+                              description="LiDAR odometry topic"),
+    ]
+    sim_time = ParameterValue(LaunchConfiguration("use_sim_time"), value_type=bool)
+    remaps = [("points", LaunchConfiguration("points_topic")),
+              ("odom", LaunchConfiguration("odom_topic"))]
+    nodes = [Node(package="lc2", executable=name, name=name,
+                  namespace=LaunchConfiguration("namespace"),
+                  parameters=[LaunchConfiguration("params_file"), {"use_sim_time": sim_time}],
+                  remappings=remaps, output="screen", emulate_tty=True)
+             for name in NODES]
+    return LaunchDescription([*arguments, *nodes])

@@ -1,0 +1,84 @@
+"""``lc2 eval``: evaluation sub-commands (``recall``; others register in EVAL_COMMANDS).
+
+A sub-command is a ``"module:function"`` entry in :data:`EVAL_COMMANDS`; the function is
+called as ``function(sub, name)`` with the ``lc2 eval`` subparsers and must add its parser
+and ``set_defaults(func=...)``, exactly like a top-level command module's ``add_parser``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from pathlib import Path
+
+__all__ = ["EVAL_COMMANDS", "add_parser", "add_recall_parser", "run_recall"]
+
+#: sub-command name -> "module:function" registering its parser (``function(sub, name)``).
+EVAL_COMMANDS: dict[str, str] = {
+    "recall": "lc2_core.cli.eval_cmd:add_recall_parser",
+    "loops": "lc2_core.cli.eval_loops:add_loops_parser",
+}
+
+
+def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
+    """Register ``lc2 eval`` and every sub-command of :data:`EVAL_COMMANDS`."""
+    p = sub.add_parser(name, help="evaluate place recognition (recall) and more")
+    inner = p.add_subparsers(dest="eval_command", required=True, metavar="WHAT")
+    for what, target in EVAL_COMMANDS.items():
+        module, func = target.split(":")
+        getattr(importlib.import_module(module), func)(inner, what)
+
+
+def add_recall_parser(sub: argparse._SubParsersAction, name: str) -> None:
+    """Register ``lc2 eval recall``."""
+    p = sub.add_parser(name, help="recall@N / top-1 / top-1 %% / PR of the four scenarios "
+                       "(2D-2D, 3D-3D, 2D-3D, 3D-2D) plus a Scan Context 3D-3D baseline")
+    p.add_argument("--data", type=Path, required=True, help="dataset folder")
+    p.add_argument("--db-session", required=True, help="database session (e.g. day2)")
+    p.add_argument("--query-session", required=True, help="query session (e.g. night)")
+    p.add_argument("--model", type=Path, default=None,
+                   help="model directory (default: the shipped lc2-light)")
+    p.add_argument("--threshold", type=float, default=25.0,
+                   help="threshold (m) of the JSON's top-level scenarios (default 25); "
+                   "eval.thresholds_m are computed too")
+    p.add_argument("--json", type=Path, required=True, help="write the metrics here")
+    p.add_argument("--plots", type=Path, default=None,
+                   help="directory for PNG plots (default: next to --json)")
+    p.add_argument("--config", help="YAML config (model run-time and eval sections)")
+    p.add_argument("--no-scancontext", action="store_true", help="skip the baseline")
+    p.set_defaults(func=run_recall)
+
+
+def run_recall(args: argparse.Namespace) -> int:
+    """Run the benchmark, write the JSON and plots, print a table."""
+    from lc2_core.config import load_config
+    from lc2_core.dataset import open_dataset
+    from lc2_core.evaluation.benchmark import run_benchmark
+    from lc2_core.io import atomic_write_json
+    from lc2_core.model import load_model
+
+    cfg = load_config(args.config)
+    if cfg.model.threads:
+        import torch
+
+        torch.set_num_threads(cfg.model.threads)
+    model = load_model(args.model or (cfg.model.weights or None), cfg.model)
+    ds = open_dataset(args.data)
+    thresholds = sorted({*cfg.eval.thresholds_m, args.threshold})
+    plots = args.plots or args.json.parent
+    bench = run_benchmark(ds, model, args.db_session, args.query_session,
+                          thresholds_m=thresholds, max_n=cfg.eval.max_n,
+                          batch_size=cfg.eval.batch_size,
+                          crops=cfg.eval.query_crops,
+                          scancontext=not args.no_scancontext, plot_dir=plots)
+    doc = bench.to_json(float(args.threshold))
+    atomic_write_json(args.json, doc)
+    print(f"database {args.db_session} ({model.name}), queries {args.query_session}:")
+    print(f"{'scenario':<22}{'thr':>5}{'top1':>7}{'top5':>7}{'top1%':>7}{'queries':>9}"
+          f"{'no GT':>7}")
+    for th in thresholds:
+        for name, res in bench.results[th].items():
+            print(f"{name:<22}{th:>5g}{res.top1:>7.3f}{res.top5:>7.3f}{res.top1pct:>7.3f}"
+                  f"{res.n_queries:>9d}{res.n_without_gt:>7d}")
+    print(f"lc2 eval recall: metrics in {args.json}, plots in {plots}")
+    return 0

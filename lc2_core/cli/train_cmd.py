@@ -1,0 +1,60 @@
+"""``lc2 train``: two-phase training of the encoders on a dataset folder."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
+    """Register ``lc2 train``."""
+    p = sub.add_parser(name, help="train the range and disparity encoders (phase 1 GeM + "
+                       "contrastive, phase 2 NetVLAD + triplet, PCA-whitening)")
+    p.add_argument("--config", help="YAML config (model and train sections)")
+    p.add_argument("--data", type=Path, required=True, help="dataset folder")
+    p.add_argument("--out", type=Path, required=True,
+                   help="model directory (model.safetensors, config.json, metrics.jsonl, "
+                   "checkpoint/)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT/checkpoint after its last finished epoch")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. train.phase1_epochs=1 (YAML value)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def parse_overrides(items: list[str]) -> dict[str, object]:
+    """``["a.b=1", ...]`` -> ``{"a.b": 1}`` with YAML-typed values.
+
+    Raises:
+        ConfigError: an item without ``=``.
+    """
+    import yaml
+
+    from lc2_core.errors import ConfigError
+
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE")
+        out[key.strip()] = yaml.safe_load(value)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train, write the model, print the summary."""
+    from lc2_core.config import load_config
+    from lc2_core.train.trainer import train
+
+    cfg = load_config(args.config, overrides=parse_overrides(args.set))
+    command = "lc2 " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    res = train(args.data, cfg, args.out, resume=args.resume, progress=not args.quiet,
+                command=command)
+    print(f"lc2 train: model written to {res.out_dir} in {res.seconds:.0f} s; "
+          + ", ".join(f"{k} {v:.4f}" for k, v in res.final.items()))
+    return 0

@@ -1,0 +1,55 @@
+"""Geotagged descriptor database: on-disk format, builders and top-N retrieval.
+
+``store`` (format, atomic writes, checksums, append), ``search`` (exact / faiss ANN search
+with a radius prior), ``sources`` (dataset sessions, image folders + geotag CSV, rosbag2),
+``stereo`` (SGBM), ``depth_plugin`` (TorchScript / ONNX monocular depth) and ``build``
+(batched encoding into a database).
+"""
+
+from __future__ import annotations
+
+from lc2_core.database.errors import (
+    DatabaseError,
+    DepthPluginError,
+    EncoderMismatchError,
+    IntegrityError,
+    SourceError,
+)
+from lc2_core.database.search import Candidate, SearchResult, candidates, index_spec, search
+from lc2_core.database.store import (
+    GEOTAG_COLUMNS,
+    Database,
+    EncoderInfo,
+    PartData,
+    VerifyReport,
+    append_database,
+    create_database,
+    load_database,
+    read_manifest,
+    verify_database,
+    write_index,
+)
+
+__all__ = [
+    "GEOTAG_COLUMNS",
+    "Candidate",
+    "Database",
+    "DatabaseError",
+    "DepthPluginError",
+    "EncoderInfo",
+    "EncoderMismatchError",
+    "IntegrityError",
+    "PartData",
+    "SearchResult",
+    "SourceError",
+    "VerifyReport",
+    "append_database",
+    "candidates",
+    "create_database",
+    "index_spec",
+    "load_database",
+    "read_manifest",
+    "search",
+    "verify_database",
+    "write_index",
+]

@@ -1,0 +1,33 @@
+"""Errors of the geotagged database: format, integrity, encoder identity, sources."""
+
+from __future__ import annotations
+
+from lc2_core.errors import Lc2Error
+
+__all__ = [
+    "DatabaseError",
+    "DepthPluginError",
+    "EncoderMismatchError",
+    "IntegrityError",
+    "SourceError",
+]
+
+
+class DatabaseError(Lc2Error, ValueError):
+    """A database directory is missing, malformed or cannot be written."""
+
+
+class IntegrityError(DatabaseError):
+    """A database file does not match its manifest (checksum, size, shape, count)."""
+
+
+class EncoderMismatchError(DatabaseError):
+    """The database was built by another encoder (weights hash, dimension or modality)."""
+
+
+class SourceError(DatabaseError):
+    """An input to a database build (images, geotag CSV, bag, stereo pair) is unusable."""
+
+
+class DepthPluginError(SourceError):
+    """A user-supplied depth model cannot be loaded or gives unusable output."""

@@ -1,0 +1,761 @@
+"""The on-disk geotagged descriptor database: format, atomic writes, checksums, append.
+
+A database is a directory::
+
+    DB/
+      manifest.json               format, version, encoder identity, origin, parts, checksums
+      p<k>-<tag>-descriptors.npy  (n, D) float32, L2-normalised descriptors of one part
+      p<k>-<tag>-geotags.npy      (n, 8) float64: stamp, lat, lon, alt, x, y, z, yaw
+      p<k>-<tag>-names.npy        (n,) bytes (UTF-8): where each entry came from
+      index-<kind>-<tag>.faiss    optional ANN index over all parts (faiss serialisation)
+
+A *part* is one appended image session. Array files are immutable once written and
+``manifest.json`` is the commit point:
+
+* a new database is staged in a temporary sibling directory and renamed into place;
+* rebuilding or appending to an existing database writes new, uniquely named files beside
+  the old ones, then replaces ``manifest.json`` atomically (:mod:`lc2_core.io`), then deletes
+  the files the new manifest no longer references.
+
+So a crash at any point leaves either the old or the new database, never half of one; a
+killed writer at worst leaves unreferenced files, which :func:`verify_database` reports and
+the next write removes. Loading verifies every file's size, sha256, dtype and shape against
+the manifest, and refuses a database made by another encoder before reading any array.
+Nothing is unpickled: arrays are plain ``.npy`` parsed without pickle support.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import fcntl
+import hashlib
+import io
+import json
+import os
+import re
+import secrets
+import shutil
+import tempfile
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lc2_core.database.errors import DatabaseError, EncoderMismatchError, IntegrityError
+from lc2_core.io import atomic_open, atomic_write_json
+
+__all__ = [
+    "FORMAT",
+    "GEOTAG_COLUMNS",
+    "VERSION",
+    "Database",
+    "EncoderInfo",
+    "PartData",
+    "VerifyReport",
+    "append_database",
+    "create_database",
+    "load_database",
+    "read_manifest",
+    "verify_database",
+    "write_index",
+]
+
+FORMAT = "lc2-database"
+VERSION = 1
+#: Columns of every ``geotags`` array.
+GEOTAG_COLUMNS = ("stamp", "lat", "lon", "alt", "x", "y", "z", "yaw")
+_OWNED = re.compile(r"^(p\d{4}-[0-9a-f]{8}-(descriptors|geotags|names)\.npy"
+                    r"|index-(ivf|hnsw)-[0-9a-f]{8}\.faiss)$")
+_UNIT_TOL = 1e-3
+_LOCK = ".lc2-writer.lock"
+
+
+@dataclass(frozen=True)
+class EncoderInfo:
+    """Identity of the encoder that made (or must match) a database's descriptors.
+
+    Attributes:
+        name: encoder name (architecture / variant).
+        weights_sha256: sha256 of its weights; the key that decides compatibility.
+        dim: descriptor dimension.
+        modality: ``"disparity"`` or ``"range"``.
+    """
+
+    name: str
+    weights_sha256: str
+    dim: int
+    modality: str
+
+    @classmethod
+    def of(cls, encoder: Any, modality: str = "disparity") -> EncoderInfo:
+        """The identity of an :class:`~lc2_core.model.Encoder`, an ``LC2Model`` (its encoder
+        of ``modality``) or an :class:`EncoderInfo` (returned as is)."""
+        if isinstance(encoder, EncoderInfo):
+            return encoder
+        branch = f"{modality}_encoder"
+        if hasattr(encoder, branch):
+            encoder = getattr(encoder, branch)
+        try:
+            return cls(str(encoder.name), str(encoder.weights_sha256), int(encoder.dim),
+                       str(encoder.modality))
+        except AttributeError as exc:
+            raise DatabaseError(f"{type(encoder).__name__} is not an encoder (needs name, "
+                                f"weights_sha256, dim, modality): {exc}") from None
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain-data form for the manifest."""
+        return {"name": self.name, "weights_sha256": self.weights_sha256, "dim": self.dim,
+                "modality": self.modality}
+
+
+@dataclass(frozen=True)
+class PartData:
+    """One image session to write: descriptors with their geotags and entry names.
+
+    Attributes:
+        name: session name (e.g. ``day2``); unique within a database.
+        source: where it came from (free text, e.g. ``dataset:/data/town#day2``).
+        descriptors: (n, D) float32, L2-normalised.
+        geotags: (n, 8) float64 in :data:`GEOTAG_COLUMNS` order (NaN = unknown).
+        names: n entry names (file names, ``session/index``, ``topic@stamp``).
+    """
+
+    name: str
+    source: str
+    descriptors: np.ndarray
+    geotags: np.ndarray
+    names: list[str]
+
+    def __post_init__(self) -> None:
+        d, g = self.descriptors, self.geotags
+        if d.ndim != 2 or d.shape[0] == 0 or d.dtype != np.float32:
+            raise DatabaseError(f"part {self.name!r}: descriptors must be a non-empty (n, D) "
+                                f"float32 array, got {d.dtype} {d.shape}")
+        if g.shape != (d.shape[0], len(GEOTAG_COLUMNS)) or g.dtype != np.float64:
+            raise DatabaseError(f"part {self.name!r}: geotags must be float64 "
+                                f"({d.shape[0]}, {len(GEOTAG_COLUMNS)}), got {g.dtype} {g.shape}")
+        if len(self.names) != d.shape[0]:
+            raise DatabaseError(f"part {self.name!r}: {len(self.names)} names for "
+                                f"{d.shape[0]} descriptors")
+        if not np.isfinite(d).all():
+            raise DatabaseError(f"part {self.name!r}: descriptors contain NaN or inf")
+        norms = np.linalg.norm(d, axis=1)
+        if np.abs(norms - 1).max() > _UNIT_TOL:
+            raise DatabaseError(f"part {self.name!r}: descriptors are not L2-normalised "
+                                f"(norms {norms.min():.4f}..{norms.max():.4f})")
+        if not np.isfinite(g[:, 4:6]).all():
+            raise DatabaseError(f"part {self.name!r}: every entry needs a finite local x, y")
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    """Outcome of :func:`verify_database`: ``problems`` make it invalid, ``warnings`` not."""
+
+    path: Path
+    count: int
+    problems: list[str]
+    warnings: list[str]
+
+    @property
+    def ok(self) -> bool:
+        """True when no problem was found."""
+        return not self.problems
+
+
+# --------------------------------------------------------------------------- file level
+
+
+class _HashingWriter:
+    """File-like wrapper that hashes and counts what ``np.save`` writes through it."""
+
+    def __init__(self, fh: Any) -> None:
+        self.fh = fh
+        self.sha = hashlib.sha256()
+        self.size = 0
+
+    def write(self, data: bytes) -> int:
+        self.sha.update(data)
+        self.size += len(data)
+        return self.fh.write(data)
+
+
+def _write_npy(directory: Path, fname: str, array: np.ndarray) -> dict[str, Any]:
+    """Write one array atomically; return its manifest entry (sha256, bytes, dtype, shape)."""
+    arr = np.ascontiguousarray(array)
+    with atomic_open(directory / fname, "wb") as fh:
+        writer = _HashingWriter(fh)
+        np.lib.format.write_array(writer, arr, allow_pickle=False)
+    return {"sha256": writer.sha.hexdigest(), "bytes": writer.size, "dtype": arr.dtype.str,
+            "shape": list(arr.shape)}
+
+
+def _write_blob(directory: Path, fname: str, data: bytes) -> dict[str, Any]:
+    with atomic_open(directory / fname, "wb") as fh:
+        fh.write(data)
+    return {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+
+
+def _read_checked(path: Path, entry: Mapping[str, Any], verify: bool) -> bytearray:
+    """Read a whole file into a writable buffer, checking its size and (optionally) sha256."""
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise IntegrityError(f"{path}: missing ({exc.strerror})") from None
+    if size != entry["bytes"]:
+        raise IntegrityError(f"{path}: {size} bytes, manifest says {entry['bytes']}")
+    buf = bytearray(size)
+    with open(path, "rb") as fh:
+        if fh.readinto(buf) != size:
+            raise IntegrityError(f"{path}: short read")
+    if verify:
+        digest = hashlib.sha256(buf).hexdigest()
+        if digest != entry["sha256"]:
+            raise IntegrityError(f"{path}: sha256 {digest[:12]}... does not match the "
+                                 f"manifest's {entry['sha256'][:12]}... (file changed or "
+                                 f"corrupted)")
+    return buf
+
+
+def _check_file(path: Path, entry: Mapping[str, Any], verify: bool) -> None:
+    """Check a file's size and (optionally) sha256 by streaming it."""
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise IntegrityError(f"{path}: missing ({exc.strerror})") from None
+    if size != entry["bytes"]:
+        raise IntegrityError(f"{path}: {size} bytes, manifest says {entry['bytes']}")
+    if verify:
+        sha = hashlib.sha256()
+        with open(path, "rb") as fh:
+            while chunk := fh.read(1 << 23):
+                sha.update(chunk)
+        if sha.hexdigest() != entry["sha256"]:
+            raise IntegrityError(f"{path}: sha256 {sha.hexdigest()[:12]}... does not match "
+                                 f"the manifest's {entry['sha256'][:12]}... (file changed or "
+                                 f"corrupted)")
+
+
+def _read_npy(path: Path, entry: Mapping[str, Any], verify: bool) -> np.ndarray:
+    """Parse a checked ``.npy`` buffer without pickle support; check dtype and shape."""
+    buf = _read_checked(path, entry, verify)
+    head = io.BytesIO(bytes(buf[:65536]))
+    try:
+        version = np.lib.format.read_magic(head)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(head)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(head)
+        else:
+            raise ValueError(f"unsupported .npy version {version}")
+    except ValueError as exc:
+        raise IntegrityError(f"{path}: not a readable .npy file: {exc}") from None
+    if dtype.hasobject or fortran:
+        raise IntegrityError(f"{path}: object or Fortran-ordered arrays are not accepted")
+    if dtype.str != entry["dtype"] or list(shape) != list(entry["shape"]):
+        raise IntegrityError(f"{path}: holds {dtype.str} {list(shape)}, manifest says "
+                             f"{entry['dtype']} {entry['shape']}")
+    count = int(np.prod(shape)) if shape else 1
+    if head.tell() + count * dtype.itemsize != len(buf):
+        raise IntegrityError(f"{path}: payload size does not match its header")
+    return np.frombuffer(buf, dtype=dtype, count=count, offset=head.tell()).reshape(shape)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+# ------------------------------------------------------------------------------ manifest
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+def read_manifest(path: str | Path) -> dict[str, Any]:
+    """Read and validate ``DB/manifest.json`` (structure only, not the array files).
+
+    Raises:
+        DatabaseError: no database at ``path``, bad JSON, another format, a newer version,
+            or missing / mistyped keys.
+    """
+    path = Path(path)
+    mpath = path / "manifest.json"
+    if not mpath.is_file():
+        raise DatabaseError(f"{path}: not an lc2 database (no manifest.json)")
+    try:
+        man = json.loads(mpath.read_text())
+    except (OSError, ValueError) as exc:
+        raise DatabaseError(f"{mpath}: unreadable manifest: {exc}") from None
+    if not isinstance(man, dict) or man.get("format") != FORMAT:
+        raise DatabaseError(f"{mpath}: not an {FORMAT} manifest")
+    if not isinstance(man.get("version"), int) or man["version"] > VERSION:
+        raise DatabaseError(f"{mpath}: format version {man.get('version')!r} is newer than "
+                            f"this lc2 reads ({VERSION}); upgrade lc2")
+    required = {"dim": int, "modality": str, "count": int, "encoder": dict, "parts": list,
+                "files": dict, "geotag_columns": list}
+    for key, typ in required.items():
+        if not isinstance(man.get(key), typ):
+            raise DatabaseError(f"{mpath}: key {key!r} missing or not a {typ.__name__}")
+    if man["geotag_columns"] != list(GEOTAG_COLUMNS):
+        raise DatabaseError(f"{mpath}: geotag columns {man['geotag_columns']} are not "
+                            f"{list(GEOTAG_COLUMNS)}")
+    for part in man["parts"]:
+        if not (isinstance(part, dict) and isinstance(part.get("count"), int)
+                and isinstance(part.get("files"), dict)
+                and all(f in man["files"] for f in part["files"].values())):
+            raise DatabaseError(f"{mpath}: malformed part entry {part!r}")
+    return man
+
+
+def _check_encoder(man: Mapping[str, Any], path: Path, expected: EncoderInfo) -> None:
+    have = man["encoder"]
+    if expected.modality != man["modality"]:
+        raise EncoderMismatchError(
+            f"{path} holds {man['modality']} descriptors; the given encoder is the "
+            f"{expected.modality} encoder")
+    if expected.dim != man["dim"]:
+        raise EncoderMismatchError(
+            f"{path} holds {man['dim']}-dimensional descriptors but encoder "
+            f"{expected.name!r} produces {expected.dim}: rebuild the database with this "
+            f"model (lc2 db build) or load the model it was built with")
+    if expected.weights_sha256 != have.get("weights_sha256"):
+        raise EncoderMismatchError(
+            f"{path} was built with encoder {have.get('name')!r} (weights sha256 "
+            f"{str(have.get('weights_sha256'))[:12]}...) but the loaded encoder is "
+            f"{expected.name!r} (weights sha256 {expected.weights_sha256[:12]}...): "
+            f"descriptors of different weights are not comparable; rebuild the database "
+            f"with this model (lc2 db build) or load the model it was built with")
+
+
+# ------------------------------------------------------------------------------ database
+
+
+class Database:
+    """A loaded database: all parts concatenated, read-only by convention.
+
+    Attributes:
+        path: the directory.
+        manifest: the validated manifest.
+        descriptors: (N, D) float32, L2-normalised.
+        geotags: (N, 8) float64 in :data:`GEOTAG_COLUMNS` order.
+        names_raw: (N,) UTF-8 bytes per entry (see :meth:`name`).
+        ann: the deserialised faiss index when the database has one, else ``None``.
+    """
+
+    def __init__(self, path: Path, manifest: dict[str, Any], descriptors: np.ndarray,
+                 geotags: np.ndarray, names_raw: np.ndarray, ann: Any | None) -> None:
+        self.path = path
+        self.manifest = manifest
+        self.descriptors = descriptors
+        self.geotags = geotags
+        self.names_raw = names_raw
+        self.ann = ann
+        self._tree: Any = None
+
+    def __len__(self) -> int:
+        return int(self.descriptors.shape[0])
+
+    def __repr__(self) -> str:
+        return (f"Database({str(self.path)!r}, {len(self)} x {self.dim} {self.modality}, "
+                f"encoder {self.encoder.name!r}, index {self.index_kind})")
+
+    @property
+    def dim(self) -> int:
+        """Descriptor dimension."""
+        return int(self.manifest["dim"])
+
+    @property
+    def modality(self) -> str:
+        """Modality of the stored descriptors (``disparity`` for camera databases)."""
+        return str(self.manifest["modality"])
+
+    @property
+    def encoder(self) -> EncoderInfo:
+        """Identity of the encoder that built the descriptors."""
+        e = self.manifest["encoder"]
+        return EncoderInfo(e["name"], e["weights_sha256"], int(e["dim"]), e["modality"])
+
+    @property
+    def origin(self) -> tuple[float, float, float] | None:
+        """Geodetic origin (lat, lon, alt) of the local ENU frame, or ``None``."""
+        o = self.manifest.get("geodetic_origin")
+        return None if o is None else (float(o["lat"]), float(o["lon"]), float(o["alt"]))
+
+    @property
+    def index_kind(self) -> str:
+        """``flat`` (exact only) or the stored ANN index kind."""
+        idx = self.manifest.get("index")
+        return "flat" if not idx else str(idx["kind"])
+
+    @property
+    def stamps(self) -> np.ndarray:
+        """(N,) image stamps (NaN when unknown)."""
+        return self.geotags[:, 0]
+
+    @property
+    def latlonalt(self) -> np.ndarray:
+        """(N, 3) geodetic geotags (NaN when the database has no origin)."""
+        return self.geotags[:, 1:4]
+
+    @property
+    def xyz(self) -> np.ndarray:
+        """(N, 3) local ENU geotags in the map frame, metres."""
+        return self.geotags[:, 4:7]
+
+    @property
+    def yaw(self) -> np.ndarray:
+        """(N,) camera heading, radians CCW from east (NaN when unknown)."""
+        return self.geotags[:, 7]
+
+    def name(self, i: int) -> str:
+        """Name of entry ``i`` (file name, ``session/index`` or ``topic@stamp``)."""
+        return bytes(self.names_raw[i]).decode("utf-8")
+
+    def part_of(self, i: int) -> str:
+        """Name of the part (session) that entry ``i`` belongs to."""
+        start = 0
+        for part in self.manifest["parts"]:
+            if i < start + part["count"]:
+                return str(part["name"])
+            start += part["count"]
+        raise IndexError(i)
+
+    def within_radius(self, xy: np.ndarray, radius_m: float) -> np.ndarray:
+        """Sorted indices of entries whose horizontal geotag lies within ``radius_m`` of
+        ``xy`` (map frame). Horizontal only: geotag altitude is the noisiest coordinate."""
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.xyz[:, :2])
+        hits = self._tree.query_ball_point(np.asarray(xy, dtype=np.float64)[:2], radius_m)
+        return np.asarray(sorted(hits), dtype=np.int64)
+
+
+def _load_parts(path: Path, man: Mapping[str, Any], verify: bool
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    desc, geo, names = [], [], []
+    for part in man["parts"]:
+        arrays = {kind: _read_npy(path / fname, man["files"][fname], verify)
+                  for kind, fname in part["files"].items()}
+        d, g, n = arrays.get("descriptors"), arrays.get("geotags"), arrays.get("names")
+        if d is None or g is None or n is None:
+            raise IntegrityError(f"{path}: part {part.get('name')!r} lacks an array")
+        if not (d.shape[0] == g.shape[0] == n.shape[0] == part["count"]):
+            raise IntegrityError(f"{path}: part {part.get('name')!r} arrays disagree on the "
+                                 f"entry count ({d.shape[0]}, {g.shape[0]}, {n.shape[0]}; "
+                                 f"manifest {part['count']})")
+        if d.ndim != 2 or d.shape[1] != man["dim"] or d.dtype != np.float32:
+            raise IntegrityError(f"{path}: part {part.get('name')!r} descriptors are "
+                                 f"{d.dtype} {d.shape}, expected float32 (n, {man['dim']})")
+        if g.shape[1:] != (len(GEOTAG_COLUMNS),) or g.dtype != np.float64:
+            raise IntegrityError(f"{path}: part {part.get('name')!r} geotags are "
+                                 f"{g.dtype} {g.shape}")
+        if n.dtype.kind != "S":
+            raise IntegrityError(f"{path}: part {part.get('name')!r} names are {n.dtype}")
+        desc.append(d)
+        geo.append(g)
+        names.append(n)
+    total = sum(d.shape[0] for d in desc)
+    if total != man["count"]:
+        raise IntegrityError(f"{path}: parts hold {total} entries, manifest count is "
+                             f"{man['count']}")
+    if not desc:
+        raise IntegrityError(f"{path}: the database has no parts")
+    width = max(n.dtype.itemsize for n in names)
+    cat = (lambda xs: xs[0]) if len(desc) == 1 else np.concatenate
+    return (cat(desc), cat(geo),
+            names[0] if len(names) == 1 else np.concatenate([n.astype(f"S{width}")
+                                                             for n in names]))
+
+
+def load_database(path: str | Path, *, encoder: Any | None = None,
+                  verify: bool = True) -> Database:
+    """Load a database, verifying it and (optionally) the encoder that will query it.
+
+    Args:
+        path: database directory.
+        encoder: an ``Encoder``, an ``LC2Model`` or an :class:`EncoderInfo`; when given, a
+            database made by other weights, another dimension or modality is refused
+            before any array is read. For an ``LC2Model`` the encoder of the database's
+            modality is compared (the queries' encoder is its trained partner).
+        verify: check every file's sha256 (sizes, dtypes and shapes are always checked).
+
+    Raises:
+        DatabaseError: no / malformed database. IntegrityError: a file does not match the
+            manifest. EncoderMismatchError: built by another encoder.
+    """
+    path = Path(path)
+    man = read_manifest(path)
+    if encoder is not None:
+        _check_encoder(man, path, EncoderInfo.of(encoder, man["modality"]))
+    desc, geo, names = _load_parts(path, man, verify)
+    ann = None
+    if man.get("index"):
+        from lc2_core.database.search import read_index_file
+
+        fname = man["index"]["file"]
+        if fname not in man["files"]:
+            raise IntegrityError(f"{path}: index file {fname} has no checksum entry")
+        _check_file(path / fname, man["files"][fname], verify)
+        ann = read_index_file(path / fname, man["index"]["params"])
+        if ann.ntotal != man["count"] or ann.d != man["dim"]:
+            raise IntegrityError(f"{path}: index holds {ann.ntotal} x {ann.d}, database is "
+                                 f"{man['count']} x {man['dim']}")
+    return Database(path, man, desc, geo, names, ann)
+
+
+# ------------------------------------------------------------------------------- writing
+
+
+@contextmanager
+def _staging(path: Path, fresh: bool) -> Iterator[tuple[Path, list[str]]]:
+    """Where new files go, and the list of them written so far.
+
+    Fresh: a temporary sibling directory, renamed to ``path`` when the body succeeds.
+    Existing: ``path`` itself (new files have unique names); on failure the files written
+    are removed, so the old manifest and its files stay untouched either way.
+    """
+    written: list[str] = []
+    if fresh:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+        try:
+            yield stage, written
+            _fsync_dir(stage)
+            os.rename(stage, path)
+            _fsync_dir(path.parent)
+        except BaseException:
+            shutil.rmtree(stage, ignore_errors=True)
+            raise
+    else:
+        try:
+            yield path, written
+        except BaseException:
+            for fname in written:
+                (path / fname).unlink(missing_ok=True)
+            raise
+
+
+@contextmanager
+def _writer_lock(path: Path) -> Iterator[None]:
+    """Hold the database's writer lock (``flock`` on ``DB/.lc2-writer.lock``) so two writers
+    cannot both read the same manifest and lose one's commit; readers never block.
+
+    Raises:
+        DatabaseError: another process is writing this database.
+    """
+    fd = os.open(path / _LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise DatabaseError(f"{path} is being written by another process; try again "
+                                f"when it has finished") from None
+        yield
+    finally:
+        os.close(fd)
+
+
+def _write_part(stage: Path, written: list[str], seq: int, part: PartData
+                ) -> tuple[dict[str, Any], dict[str, Any]]:
+    tag = f"p{seq:04d}-{secrets.token_hex(4)}"
+    encoded = [n.encode("utf-8") for n in part.names]
+    width = max(1, max(len(n) for n in encoded))
+    arrays = {"descriptors": part.descriptors, "geotags": part.geotags,
+              "names": np.array(encoded, dtype=f"S{width}")}
+    files, entries = {}, {}
+    for kind, arr in arrays.items():
+        fname = f"{tag}-{kind}.npy"
+        written.append(fname)
+        entries[fname] = _write_npy(stage, fname, arr)
+        files[kind] = fname
+    meta = {"name": part.name, "source": part.source, "count": int(part.descriptors.shape[0]),
+            "created": _now(), "files": files}
+    return meta, entries
+
+
+def _write_ann(stage: Path, written: list[str], descriptors: np.ndarray, spec: Mapping[str, Any],
+               base: Any | None = None) -> tuple[dict[str, Any], dict[str, Any], Any]:
+    """Build (or extend ``base`` with new rows) and write the ANN index."""
+    from lc2_core.database.search import build_index, serialize_index
+
+    if base is None:
+        index, params = build_index(descriptors, spec)
+    else:
+        index, params = base, dict(spec)
+        index.add(np.ascontiguousarray(descriptors, dtype=np.float32))
+    fname = f"index-{params['kind']}-{secrets.token_hex(4)}.faiss"
+    written.append(fname)
+    entry = _write_blob(stage, fname, serialize_index(index))
+    return {"kind": params["kind"], "file": fname, "params": params,
+            "count": int(index.ntotal)}, {fname: entry}, index
+
+
+def _commit(path: Path, stage: Path, man: dict[str, Any], fresh: bool) -> None:
+    atomic_write_json(stage / "manifest.json", man)
+    if not fresh:
+        _fsync_dir(path)
+        keep = set(man["files"])
+        for f in path.iterdir():
+            if f.name not in keep and (_OWNED.match(f.name) or f.name.endswith(".tmp")):
+                f.unlink(missing_ok=True)
+
+
+def create_database(path: str | Path, part: PartData, encoder: EncoderInfo,
+                    origin: tuple[float, float, float] | None, *, overwrite: bool = False,
+                    index: Mapping[str, Any] | None = None) -> Database:
+    """Write a new database holding one part (atomically; see the module docstring).
+
+    Args:
+        path: database directory to create.
+        part: the first image session.
+        encoder: identity of the encoder that made ``part.descriptors``.
+        origin: geodetic origin (lat, lon, alt) of the local ENU frame, or ``None`` when the
+            geotags are local only.
+        overwrite: replace an existing database at ``path`` (old one stays loadable until
+            the new one is complete).
+        index: ANN index spec (``{"kind": "ivf" | "hnsw", ...}``, see
+            :func:`lc2_core.database.search.build_index`); ``None`` = exact search only.
+
+    Raises:
+        DatabaseError: ``path`` exists and is not a database, or exists without
+            ``overwrite``, or the part does not match the encoder's dimension.
+    """
+    path = Path(path)
+    if part.descriptors.shape[1] != encoder.dim:
+        raise DatabaseError(f"descriptors have dimension {part.descriptors.shape[1]}, "
+                            f"encoder {encoder.name!r} says {encoder.dim}")
+    fresh = not path.exists()
+    if not fresh:
+        read_manifest(path)  # only ever replace a database, never arbitrary directories
+        if not overwrite:
+            raise DatabaseError(f"{path} already exists (use overwrite / --force to replace "
+                                f"it, or append to it)")
+    with (nullcontext() if fresh else _writer_lock(path),
+          _staging(path, fresh) as (stage, written)):
+        meta, files = _write_part(stage, written, 0, part)
+        man: dict[str, Any] = {
+            "format": FORMAT, "version": VERSION, "created": _now(), "modified": _now(),
+            "modality": encoder.modality, "dim": encoder.dim, "dtype": "float32",
+            "metric": "inner_product (unit vectors; distance = sqrt(2 - 2 ip))",
+            "encoder": encoder.to_json(),
+            "geodetic_origin": None if origin is None else
+            {"lat": float(origin[0]), "lon": float(origin[1]), "alt": float(origin[2])},
+            "count": meta["count"], "geotag_columns": list(GEOTAG_COLUMNS),
+            "parts": [meta], "files": files, "index": None}
+        if index is not None and index.get("kind", "flat") != "flat":
+            man["index"], entry, _ = _write_ann(stage, written, part.descriptors, index)
+            man["files"].update(entry)
+        _commit(path, stage, man, fresh)
+    return load_database(path, verify=False)
+
+
+def append_database(path: str | Path, part: PartData, encoder: EncoderInfo) -> Database:
+    """Append one image session to an existing database without re-encoding the others.
+
+    Existing array files are not rewritten; the new part's files are written beside them
+    and the manifest (count, parts, checksums) is replaced atomically. A stored ANN index is
+    extended with the new vectors (same trained quantiser) and rewritten.
+
+    Raises:
+        DatabaseError: no database, a part of that name already exists.
+        EncoderMismatchError: the new descriptors come from another encoder.
+        IntegrityError: the existing database fails verification.
+    """
+    path = Path(path)
+    read_manifest(path)
+    with _writer_lock(path):
+        _append_locked(path, part, encoder)
+    return load_database(path, verify=False)
+
+
+def _append_locked(path: Path, part: PartData, encoder: EncoderInfo) -> None:
+    db = load_database(path, encoder=encoder)
+    man = json.loads(json.dumps(db.manifest))
+    if any(p["name"] == part.name for p in man["parts"]):
+        raise DatabaseError(f"{path} already has a part named {part.name!r}")
+    if part.descriptors.shape[1] != db.dim:
+        raise EncoderMismatchError(f"new descriptors have dimension "
+                                   f"{part.descriptors.shape[1]}, {path} holds {db.dim}")
+    with _staging(path, False) as (stage, written):
+        meta, files = _write_part(stage, written, len(man["parts"]), part)
+        man["parts"].append(meta)
+        man["files"].update(files)
+        man["count"] += meta["count"]
+        man["modified"] = _now()
+        if man.get("index"):
+            old = man["index"]
+            del man["files"][old["file"]]
+            man["index"], entry, _ = _write_ann(stage, written, part.descriptors,
+                                                old["params"], base=db.ann)
+            man["files"].update(entry)
+        _commit(path, stage, man, False)
+
+
+def write_index(path: str | Path, spec: Mapping[str, Any] | None) -> Database:
+    """Build (or, with ``spec`` None / kind ``flat``, drop) the ANN index of a database."""
+    path = Path(path)
+    read_manifest(path)
+    with _writer_lock(path):
+        db = load_database(path)
+        man = json.loads(json.dumps(db.manifest))
+        if man.get("index"):
+            del man["files"][man["index"]["file"]]
+            man["index"] = None
+        with _staging(path, False) as (stage, written):
+            if spec is not None and spec.get("kind", "flat") != "flat":
+                man["index"], entry, _ = _write_ann(stage, written, db.descriptors, spec)
+                man["files"].update(entry)
+            man["modified"] = _now()
+            _commit(path, stage, man, False)
+    return load_database(path, verify=False)
+
+
+# ------------------------------------------------------------------------------ checking
+
+
+def verify_database(path: str | Path) -> VerifyReport:
+    """Check everything: manifest, every checksum, shapes, counts, unit-norm finite
+    descriptors, finite local geotags, the index; list unreferenced files as warnings.
+
+    Never raises for a bad database; the problems are in the report.
+    """
+    path = Path(path)
+    problems: list[str] = []
+    warnings: list[str] = []
+    try:
+        man = read_manifest(path)
+    except DatabaseError as exc:
+        return VerifyReport(path, 0, [str(exc)], [])
+    try:
+        db = load_database(path, verify=True)
+    except DatabaseError as exc:
+        return VerifyReport(path, 0, [str(exc)], [])
+    norms = np.linalg.norm(db.descriptors, axis=1)
+    bad = ~np.isfinite(norms) | (np.abs(norms - 1) > _UNIT_TOL)
+    if bad.any():
+        problems.append(f"{int(bad.sum())} descriptors are not finite unit vectors "
+                        f"(first: entry {int(np.flatnonzero(bad)[0])})")
+    if not np.isfinite(db.xyz[:, :2]).all():
+        problems.append("some entries have a non-finite local x, y geotag")
+    if db.origin is not None and not np.isfinite(db.latlonalt[:, :2]).all():
+        problems.append("some entries have a non-finite lat, lon although the database "
+                        "has a geodetic origin")
+    names = [p["name"] for p in man["parts"]]
+    if len(set(names)) != len(names):
+        problems.append(f"duplicate part names: {names}")
+    if man["encoder"].get("dim") != man["dim"]:
+        problems.append(f"encoder dimension {man['encoder'].get('dim')} != dim {man['dim']}")
+    referenced = set(man["files"]) | {"manifest.json", _LOCK}
+    for f in sorted(path.iterdir()):
+        if f.name not in referenced:
+            warnings.append(f"unreferenced file {f.name} (left by an interrupted write; the "
+                            f"next write removes lc2's own)")
+    return VerifyReport(path, len(db), problems, warnings)

@@ -1,0 +1,168 @@
+"""The place-recognition benchmark of ``lc2 eval recall``: four scenarios on two sessions.
+
+For a database session and a query session, every place (camera image + simultaneous scan)
+gives a 2D view (camera disparity, positioned at the camera's ground truth) and a 3D view
+(the range panorama cut into FoV crops, the first at the camera's yaw, positioned at the
+LiDAR's ground truth; a LiDAR scan sees all around, so a 3D view meets another view
+through its best-matching crop, as the relocalizer queries). Scenario ``Q-D`` retrieves
+database views of modality D for query views of modality Q: 2D-2D, 3D-3D, 2D-3D and 3D-2D
+(LiDAR queries against the camera database: the relocalization setting). A learning-free
+Scan Context baseline on the full range panoramas gives 3D-3D without training.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lc2_core.dataset import Dataset
+from lc2_core.evaluation.recall import (
+    RecallResult,
+    crop_distances,
+    l2_distances,
+    plot_curves,
+    recall_from_distances,
+)
+from lc2_core.evaluation.scancontext import scan_context, scan_context_distances
+from lc2_core.model.encoder import LC2Model
+from lc2_core.model.errors import EvaluationError
+from lc2_core.train.data import Places, load_places
+
+__all__ = ["SCENARIOS", "Benchmark", "run_benchmark", "scenario_distances"]
+
+log = logging.getLogger(__name__)
+#: scenario -> (query modality, database modality)
+SCENARIOS = {"2D-2D": ("2D", "2D"), "3D-3D": ("3D", "3D"), "2D-3D": ("2D", "3D"),
+             "3D-2D": ("3D", "2D")}
+SCANCONTEXT = "3D-3D Scan Context"
+
+
+@dataclass(frozen=True)
+class Benchmark:
+    """Results of one database / query session pair.
+
+    Attributes:
+        db_session, query_session: the sessions.
+        results: threshold (m) -> scenario -> :class:`RecallResult` (the four scenarios
+            plus ``"3D-3D Scan Context"`` when the baseline ran).
+        model_name, model_sha256: which encoders made the descriptors.
+    """
+
+    db_session: str
+    query_session: str
+    results: dict[float, dict[str, RecallResult]]
+    model_name: str
+    model_sha256: dict[str, str]
+
+    def to_json(self, threshold_m: float) -> dict[str, Any]:
+        """The ``--json`` document: ``{"db_session", "query_session", "threshold_m",
+        "scenarios": {name: {"top1", "top5", "top1pct", "n_queries", ...}}}`` at
+        ``threshold_m``, plus ``baselines`` and ``by_threshold`` (every threshold)."""
+
+        def block(th: float) -> dict[str, Any]:
+            res = self.results[th]
+            return {"scenarios": {k: res[k].summary() for k in SCENARIOS},
+                    "baselines": {k: v.summary() for k, v in res.items()
+                                  if k not in SCENARIOS}}
+
+        if threshold_m not in self.results:
+            raise EvaluationError(f"no results at {threshold_m} m; have "
+                                  f"{sorted(self.results)}")
+        main = block(threshold_m)
+        return {"db_session": self.db_session, "query_session": self.query_session,
+                "threshold_m": threshold_m, "scenarios": main["scenarios"],
+                "baselines": main["baselines"], "model": {"name": self.model_name,
+                                                          "sha256": self.model_sha256},
+                "by_threshold": {f"{th:g}": block(th) for th in sorted(self.results)}}
+
+
+def _views(model: LC2Model, places: Places, batch: int) -> dict[str, tuple[np.ndarray,
+                                                                          np.ndarray]]:
+    """modality -> (descriptors, positions); 3D descriptors are (P, C, D), one per crop."""
+    p, c, h, w = places.ranges.shape
+    r = model.range_encoder.encode(places.ranges.reshape(p * c, h, w).astype(np.float32),
+                                   batch_size=batch).reshape(p, c, -1)
+    d = model.disparity_encoder.encode(places.disparity.astype(np.float32), batch_size=batch)
+    return {"3D": (r, places.lidar_xy), "2D": (d, places.cam_xy)}
+
+
+def scenario_distances(query: np.ndarray, database: np.ndarray, q_mod: str,
+                       db_mod: str) -> np.ndarray:
+    """(Q, N) distances of one scenario; a 3D side meets the other through its best crop.
+
+    3D descriptors are (P, C, D) (crop 0 at the camera yaw), 2D ones (P, D). In 3D-3D the
+    query's crops meet the database panorama's crop 0, which covers every relative heading
+    in steps of 360 / C degrees.
+    """
+    if q_mod == "2D" and db_mod == "2D":
+        return l2_distances(query, database)
+    if q_mod == "3D" and db_mod == "2D":
+        return crop_distances(query, database)[0]
+    if q_mod == "2D" and db_mod == "3D":
+        return crop_distances(database, query)[0].T
+    return crop_distances(query, database[:, 0])[0]
+
+
+def _scan_contexts(ds: Dataset, session: str, places: Places) -> np.ndarray:
+    s = ds.session(session)
+    return np.stack([scan_context(np.asarray(s.range_images[i], dtype=np.float32), ds.lidar)
+                     for i in places.scan])
+
+
+def run_benchmark(ds: Dataset, model: LC2Model, db_session: str, query_session: str, *,
+                  thresholds_m: list[float], max_n: int = 25, batch_size: int = 32,
+                  crops: int = 8, scancontext: bool = True,
+                  plot_dir: str | Path | None = None, progress: bool = True) -> Benchmark:
+    """Encode both sessions and compute the metrics of every scenario and threshold.
+
+    Args:
+        ds: the dataset.
+        model: the encoders (and their preprocessing).
+        db_session, query_session: session names.
+        thresholds_m: ground-truth thresholds (e.g. 10 and 25 m).
+        max_n: length of the recall@N curves.
+        batch_size: images per forward pass.
+        crops: FoV crops per LiDAR panorama; a 3D view meets another through its best crop
+            (1 = only the crop at the camera yaw).
+        scancontext: also run the Scan Context 3D-3D baseline.
+        plot_dir: write ``recall_<db>_<query>_<th>m.png`` there (None = no plots).
+        progress: progress bars while preparing inputs.
+
+    Raises:
+        EvaluationError: unknown sessions or no thresholds.
+    """
+    if not thresholds_m:
+        raise EvaluationError("give at least one threshold")
+    for name in (db_session, query_session):
+        if name not in ds.sessions:
+            raise EvaluationError(f"no session {name!r} in {ds.path}; sessions: "
+                                  f"{', '.join(ds.sessions)}")
+    db = load_places(ds, [db_session], model, crops=crops, progress=progress)
+    q = load_places(ds, [query_session], model, crops=crops, progress=progress)
+    dbv, qv = _views(model, db, batch_size), _views(model, q, batch_size)
+    sc_dist = None
+    if scancontext:
+        sc_dist = scan_context_distances(_scan_contexts(ds, query_session, q),
+                                         _scan_contexts(ds, db_session, db))
+    dists = {name: scenario_distances(qv[qm][0], dbv[dm][0], qm, dm)
+             for name, (qm, dm) in SCENARIOS.items()}
+    results: dict[float, dict[str, RecallResult]] = {}
+    for th in thresholds_m:
+        res = {}
+        for name, (qm, dm) in SCENARIOS.items():
+            res[name] = recall_from_distances(dists[name], dbv[dm][1], qv[qm][1], float(th),
+                                              max_n)
+        if sc_dist is not None:
+            res[SCANCONTEXT] = recall_from_distances(sc_dist, db.lidar_xy, q.lidar_xy,
+                                                     float(th), max_n)
+        results[float(th)] = res
+        if plot_dir is not None:
+            path = Path(plot_dir) / f"recall_{db_session}_{query_session}_{th:g}m.png"
+            plot_curves(res, path, f"{model.name}: database {db_session}, queries "
+                        f"{query_session}, {th:g} m")
+    sha = {m: model.encoder(m).weights_sha256 for m in ("range", "disparity")}
+    return Benchmark(db_session, query_session, results, model.name, sha)

@@ -1,0 +1,512 @@
+"""The per-stage cores of the online pipeline: one method call per incoming message.
+
+The ROS nodes (:mod:`lc2_ros`) are thin: they decode a message, make exactly one call into
+one of these objects and publish what it returns. The offline pipeline (``lc2 offline``)
+feeds the same objects from a dataset or a bag in stamp order, so online and offline runs
+give the same keyframes, range images, descriptors and candidates (the node integration
+test checks this). The pose graph's result also depends on *when* each loop arrives
+relative to the keyframes (the online graph re-tests loops every few keyframes); offline it
+is identical to a live run when the calls come in the same order, e.g. candidates right
+after the odometry sample of their query (what a fast pipeline does live).
+
+Stages (all stamps are integer nanoseconds; poses are 4 x 4 float64):
+
+* :class:`RangeImageStage` - ``on_odom(stamp, T_odom_base)`` and ``on_scan(stamp, points,
+  ring, frame_id)``, each returning a list of :class:`RangeImageResult`: the range image of
+  every *query* keyframe whose scan has been paired with it.
+* :class:`EncoderStage` - ``encode_range(range_image)`` / ``encode_disparity(disparity)``
+  -> (D,) float32 unit descriptor (the model's fastest checked inference path).
+* :class:`RetrievalStage` - ``query(descriptor)`` -> geotagged database candidates, best
+  first.
+* :class:`PoseGraphStage` - ``on_odom(stamp, T_odom_base)`` -> :class:`OdomResult` (the
+  corrected pose ``T_map_odom @ T_odom_base``) and ``on_candidates(stamp, candidates)`` ->
+  :class:`LoopResult` (or ``None`` while the message waits for its odometry).
+
+Offline use is the same calls in stamp order, e.g. for one session::
+
+    ri, enc, ret, pg = (RangeImageStage(cfg), EncoderStage(cfg), RetrievalStage(cfg),
+                        PoseGraphStage(cfg))
+    for stamp, points, pose in scans_with_odometry:
+        images = ri.on_scan(stamp, points) + ri.on_odom(stamp, pose)
+        corrected = pg.on_odom(stamp, pose).corrected
+        for img in images:
+            cands = ret.query(enc.encode_range(img.image))
+            pg.on_candidates(img.scan_stamp_ns, loop_candidates(img.scan_stamp_ns, cands))
+
+Pairing scans and odometry: they arrive on separate topics, in any order.
+:class:`RangeImageStage` runs :class:`~lc2_core.keyframes.KeyframeSelector` on the
+odometry (the pose-graph stage runs the same selector, so both agree on the keyframes) and
+pairs each query keyframe with the held scan nearest to its stamp within
+``keyframe.stamp_tolerance_s``, as soon as no closer scan can come (an exact match within
+1 ms, or a held scan at or after the keyframe's stamp). Up to ``nodes.pending_scans`` scans
+wait for their odometry; a query keyframe waits for its scan until a later scan shows that
+none will come (counted in ``missed_keyframes``).
+
+Errors: odometry out of order raises :class:`~lc2_core.errors.StampError` (with a
+``reason``); unusable arrays raise :class:`~lc2_core.errors.ProjectionError` or
+:class:`~lc2_core.model.errors.ModelError`. A stage's state is unchanged by a call that
+raised, so a caller may count the drop and go on.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from lc2_core.config import Config
+from lc2_core.errors import ProjectionError, StampError
+from lc2_core.keyframes import Keyframe, KeyframeSelector, OdometryGate, StampedPose
+from lc2_core.projection import project
+from lc2_core.sensors import lidar_from_config
+
+if TYPE_CHECKING:
+    from lc2_core.database import Candidate, Database, EncoderInfo
+    from lc2_core.model import LC2Model
+    from lc2_core.posegraph.candidates import LoopCandidate
+    from lc2_core.posegraph.online import LoopRecord, OnlinePoseGraph
+
+__all__ = ["EncoderStage", "LoopResult", "OdomResult", "PoseGraphStage", "RangeImageResult",
+           "RangeImageStage", "RetrievalStage", "database_encoder_info", "loop_candidates",
+           "ros_pose_covariance"]
+
+
+@dataclass(frozen=True)
+class RangeImageResult:
+    """A query keyframe's range image.
+
+    Attributes:
+        keyframe: the keyframe (odometry stamp and pose).
+        scan_stamp_ns: stamp of the scan it was projected from (the output's stamp).
+        frame_id: the scan's frame.
+        image: (H, W) float32 range in metres, 0 = no return.
+        fill_fraction: fraction of pixels with a return.
+    """
+
+    keyframe: Keyframe
+    scan_stamp_ns: int
+    frame_id: str
+    image: np.ndarray
+    fill_fraction: float
+
+
+@dataclass(frozen=True)
+class _Scan:
+    stamp_ns: int
+    points: np.ndarray
+    ring: np.ndarray | None
+    frame_id: str
+
+
+class RangeImageStage:
+    """Keyframe selection + range-image projection (the range_image_node's core).
+
+    Args:
+        cfg: uses ``sensor``, ``projection``, ``keyframe`` and ``nodes.pending_scans``.
+
+    Raises:
+        ConfigError: an unusable sensor section.
+    """
+
+    def __init__(self, cfg: Config) -> None:
+        self._cfg = cfg
+        self.lidar = lidar_from_config(cfg.sensor)
+        self.height = cfg.projection.height or self.lidar.beams
+        self.width = cfg.projection.width or self.lidar.columns
+        self.gate = OdometryGate(cfg.keyframe)
+        self.selector = KeyframeSelector(cfg.keyframe)
+        self._tol_ns = int(cfg.keyframe.stamp_tolerance_s * 1e9)
+        self._scans: deque[_Scan] = deque(maxlen=cfg.nodes.pending_scans)
+        self._waiting: deque[Keyframe] = deque(maxlen=cfg.nodes.pending_scans)
+        self.missed_keyframes = 0
+
+    def on_odom(self, stamp_ns: int, pose: np.ndarray) -> list[RangeImageResult]:
+        """One odometry sample: may make a query keyframe whose scan is already here.
+
+        Raises:
+            StampError: out-of-order or jumping odometry (the sample is ignored).
+        """
+        sample = self.gate.accept(StampedPose(int(stamp_ns), np.asarray(pose, np.float64)))
+        kf = self.selector.update(sample)
+        if kf is None or not kf.is_query:
+            return []
+        scan = self._match(kf)
+        if scan is None:
+            self._waiting.append(kf)
+            return []
+        return [self._pair(kf, scan)]
+
+    def on_scan(self, stamp_ns: int, points: np.ndarray, ring: np.ndarray | None = None,
+                frame_id: str = "") -> list[RangeImageResult]:
+        """One scan: projected now if a waiting query keyframe is best served by it.
+
+        Args:
+            points: (N, 3) float32 finite points in the sensor frame.
+            ring: optional (N,) beam index per point (used when ``projection.use_ring``).
+
+        Raises:
+            ProjectionError: not an N x 3 array, or a ring of the wrong length.
+        """
+        pts = np.asarray(points, dtype=np.float32)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ProjectionError(f"points must be N x 3, got shape {pts.shape}")
+        if ring is not None and np.asarray(ring).shape != (pts.shape[0],):
+            raise ProjectionError(f"ring has shape {np.asarray(ring).shape} for "
+                                  f"{pts.shape[0]} points")
+        scan = _Scan(int(stamp_ns), pts, ring if self._cfg.projection.use_ring else None,
+                     frame_id)
+        self._scans.append(scan)
+        out = []
+        for kf in list(self._waiting):
+            best = self._match(kf)
+            if best is not None:
+                out.append(self._pair(kf, best))
+            elif scan.stamp_ns > kf.stamp_ns + self._tol_ns:
+                # no later scan can lie within the tolerance of this keyframe any more
+                self._waiting.remove(kf)
+                self.missed_keyframes += 1
+        return out
+
+    def _match(self, kf: Keyframe) -> _Scan | None:
+        """The held scan nearest to ``kf`` within the tolerance, once no closer one can come.
+
+        Scans arrive in stamp order, so the nearest is final when it is exact (within 1 ms)
+        or when a held scan is already at or after the keyframe's stamp.
+        """
+        near = [s for s in self._scans if abs(s.stamp_ns - kf.stamp_ns) <= self._tol_ns]
+        if not near:
+            return None
+        best = min(near, key=lambda s: abs(s.stamp_ns - kf.stamp_ns))
+        final = (abs(best.stamp_ns - kf.stamp_ns) <= 1_000_000
+                 or any(s.stamp_ns >= kf.stamp_ns for s in self._scans))
+        return best if final else None
+
+    def _pair(self, kf: Keyframe, scan: _Scan) -> RangeImageResult:
+        if kf in self._waiting:
+            self._waiting.remove(kf)
+        self._scans.remove(scan)
+        return self._project(kf, scan)
+
+    def project(self, points: np.ndarray, ring: np.ndarray | None = None) -> np.ndarray:
+        """Project one scan with this stage's sensor and limits: (H, W) float32 range."""
+        proj = self._cfg.projection
+        max_range = proj.max_range_m or self.lidar.max_range_m
+        img = project(points, self.lidar, height=self.height, width=self.width, ring=ring,
+                      min_range=proj.min_range_m, max_range=max_range)
+        return img.range
+
+    def _project(self, kf: Keyframe, scan: _Scan) -> RangeImageResult:
+        image = self.project(scan.points, scan.ring)
+        return RangeImageResult(kf, scan.stamp_ns, scan.frame_id, image,
+                                float(np.count_nonzero(image)) / image.size)
+
+
+class EncoderStage:
+    """Descriptors of range images (LiDAR queries) and disparity images (camera queries).
+
+    Args:
+        cfg: ``model`` (weights directory, inference path, device, threads) and ``camera``
+            (the FoV crop of the range panorama the encoder sees).
+        model: an already loaded :class:`~lc2_core.model.LC2Model`; loaded from
+            ``model.weights`` (or the shipped model) when ``None``.
+
+    Raises:
+        ModelError: the model cannot be loaded (missing directory, bad checksum ...).
+    """
+
+    def __init__(self, cfg: Config, model: LC2Model | None = None) -> None:
+        from lc2_core.model import load_model
+
+        self._cfg = cfg
+        weights = Path(cfg.model.weights) if cfg.model.weights else None
+        self.model = model if model is not None else load_model(weights, cfg.model)
+
+    def warmup(self) -> None:
+        """Encode one blank input per modality, so inference-path selection (``auto``) and
+        lazy initialisation happen at start, not on the first real message."""
+        blank = np.zeros(self.model.input_shape, dtype=np.float32)
+        self.model.range_encoder.encode(blank[None])
+        self.model.disparity_encoder.encode(blank[None])
+
+    @property
+    def dim(self) -> int:
+        """Descriptor length."""
+        return int(self.model.range_encoder.dim)
+
+    def encode_range(self, range_image: np.ndarray) -> np.ndarray:
+        """(H, W) range image in metres -> (D,) descriptor of its camera-FoV crop."""
+        cam = self._cfg.camera
+        x = self.model.prepare_range(range_image, cam.hfov_deg, cam.yaw_deg)
+        return self.model.range_encoder.encode(x[None])[0]
+
+    def encode_disparity(self, disparity: np.ndarray) -> np.ndarray:
+        """(H, W) unscaled camera disparity -> (D,) descriptor."""
+        x = self.model.prepare_disparity(disparity)
+        return self.model.disparity_encoder.encode(x[None])[0]
+
+
+def database_encoder_info(cfg: Config) -> EncoderInfo:
+    """Identity of the disparity encoder of the configured model (``model.weights`` or the
+    shipped one), read from its ``config.json`` without loading the weights: the database
+    must have been built by it, since the queries come from its paired range encoder.
+
+    Raises:
+        ModelError: the model directory or its config cannot be read.
+    """
+    from lc2_core.database import EncoderInfo
+    from lc2_core.model import ModelError, default_model_path, read_model_config
+
+    directory = Path(cfg.model.weights) if cfg.model.weights else default_model_path()
+    meta = read_model_config(directory)
+    try:
+        enc = meta["encoders"]["disparity"]
+        return EncoderInfo(str(meta["name"]), str(enc["sha256"]), int(enc["dim"]), "disparity")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ModelError(f"{directory}/config.json has no disparity encoder entry: "
+                         f"{exc}") from None
+
+
+def loop_candidates(stamp_ns: int, candidates: list[Candidate]) -> list[LoopCandidate]:
+    """Retrieval candidates of the query at ``stamp_ns`` -> pose-graph loop candidates.
+
+    The distance is rounded to float32, as the ``lc2/loop_candidates`` table carries it, so
+    offline runs and the nodes gate loops identically.
+    """
+    from lc2_core.posegraph.candidates import LoopCandidate
+
+    return [LoopCandidate(stamp_ns * 1e-9, -1, c.db_index, *map(float, c.xyz), yaw=c.yaw,
+                          distance=float(np.float32(c.distance)), rank=c.rank)
+            for c in candidates]
+
+
+class RetrievalStage:
+    """Top-N geotagged database matches of a query descriptor (the retrieval_node's core).
+
+    Args:
+        cfg: ``database.path`` and the ``retrieval`` section.
+        database: an already loaded database; loaded from ``database.path`` (checked against
+            the configured model's encoder) when ``None``.
+
+    Raises:
+        DatabaseError: no path set, no database there, corrupt files, or a database built
+            by another encoder. ModelError: the model's config cannot be read.
+    """
+
+    def __init__(self, cfg: Config, database: Database | None = None) -> None:
+        self._cfg = cfg
+        self.db = database if database is not None else self.load(cfg)
+
+    @staticmethod
+    def load(cfg: Config) -> Database:
+        """Load and verify the database of ``cfg`` (see the class's Raises)."""
+        from lc2_core.database import DatabaseError, load_database
+
+        if not cfg.database.path:
+            raise DatabaseError("database.path is not set: point it at a database directory "
+                                "(lc2 db build)")
+        return load_database(cfg.database.path, encoder=database_encoder_info(cfg))
+
+    def reconfigure(self, cfg: Config, database: Database | None = None) -> None:
+        """Use new retrieval settings and optionally a new database (after a live change)."""
+        self._cfg = cfg
+        if database is not None:
+            self.db = database
+
+    def query(self, descriptor: np.ndarray) -> list[Candidate]:
+        """Candidates of one (D,) descriptor, best first (``retrieval.top_k``,
+        ``retrieval.max_distance``).
+
+        Raises:
+            DatabaseError: wrong dimension or non-finite values.
+        """
+        from lc2_core.database import candidates, search
+
+        result = search(self.db, np.asarray(descriptor, dtype=np.float32),
+                        self._cfg.retrieval.top_k)
+        return candidates(self.db, result, 0, self._cfg.retrieval)
+
+    def describe(self) -> dict[str, Any]:
+        """Size, dimension, modality and encoder of the loaded database (for logs)."""
+        return {"path": str(self.db.path), "count": len(self.db), "dim": self.db.dim,
+                "modality": self.db.modality, "encoder": self.db.encoder.name,
+                "index": self.db.index_kind}
+
+
+def ros_pose_covariance(cov_gtsam: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """A GTSAM Pose3 marginal (rotation then translation, body frame) -> the 6 x 6 ROS pose
+    covariance (x, y, z, roll, pitch, yaw about the parent frame's axes).
+
+    Both blocks are rotated into the parent frame by the pose's rotation ``R``
+    (``J = blockdiag(R, R)``), then reordered to translation first.
+    """
+    rot = np.asarray(pose, dtype=np.float64)[:3, :3]
+    jac = np.zeros((6, 6))
+    jac[:3, :3] = rot
+    jac[3:, 3:] = rot
+    cov = jac @ np.asarray(cov_gtsam, dtype=np.float64) @ jac.T
+    order = [3, 4, 5, 0, 1, 2]
+    out = cov[np.ix_(order, order)]
+    return 0.5 * (out + out.T)
+
+
+@dataclass(frozen=True)
+class LoopResult:
+    """What one loop-candidate message did to the graph.
+
+    Attributes:
+        stamp_ns: the query stamp.
+        keyframe: graph index of the query keyframe (-1 for an empty message).
+        records: the graph's record of each candidate (status, decision).
+        map_to_odom: (4, 4) ``T_map_odom`` after the update.
+    """
+
+    stamp_ns: int
+    keyframe: int
+    records: list[LoopRecord]
+    map_to_odom: np.ndarray
+
+
+@dataclass(frozen=True)
+class OdomResult:
+    """One odometry sample, corrected.
+
+    Attributes:
+        stamp_ns: its stamp.
+        corrected: (4, 4) ``T_map_base`` = ``T_map_odom @ T_odom_base``.
+        map_to_odom: (4, 4) the correction in use.
+        keyframe: graph index of the keyframe this sample became, or -1.
+        loops: held loop-candidate messages this sample let through.
+        failed: held messages that turned out to have no keyframe (reason ``no_keyframe``).
+    """
+
+    stamp_ns: int
+    corrected: np.ndarray
+    map_to_odom: np.ndarray
+    keyframe: int
+    loops: list[LoopResult]
+    failed: list[StampError]
+
+
+class PoseGraphStage:
+    """Keyframes into the online GTSAM graph, loops from retrieval (the pose_graph_node's core).
+
+    Runs the same :class:`~lc2_core.keyframes.KeyframeSelector` as :class:`RangeImageStage`
+    on the odometry, adds each keyframe to an :class:`~lc2_core.posegraph.online.
+    OnlinePoseGraph` and feeds it the loop candidates. A candidate message whose stamp is
+    ahead of the odometry waits (up to ``nodes.pending_candidates`` messages) until the
+    odometry passes it; a stamp that falls between keyframes but matches a recent odometry
+    sample makes that sample a keyframe, so a slightly different odometry stream in the
+    range-image node does not lose the loop.
+
+    Args:
+        cfg: ``keyframe``, ``pose_graph`` and ``nodes.pending_candidates``.
+        graph: a graph to continue (e.g. :meth:`OnlinePoseGraph.load`); new when ``None``.
+    """
+
+    def __init__(self, cfg: Config, graph: OnlinePoseGraph | None = None) -> None:
+        from lc2_core.posegraph.online import OnlinePoseGraph
+
+        self._cfg = cfg
+        self._tol_ns = int(cfg.keyframe.stamp_tolerance_s * 1e9)
+        self.graph = graph if graph is not None else OnlinePoseGraph(
+            cfg.pose_graph, cfg.keyframe.stamp_tolerance_s)
+        after = round(self.graph.stamps[-1] * 1e9) if len(self.graph) else None
+        self.gate = OdometryGate(cfg.keyframe, after_ns=after)
+        self.selector = KeyframeSelector(cfg.keyframe)
+        self._recent: deque[tuple[StampedPose, float]] = deque(maxlen=200)
+        self._pending: deque[tuple[int, list[LoopCandidate]]] = deque()
+        self._map_to_odom = self.graph.map_to_odom() if len(self.graph) else np.eye(4)
+        self.overflow = 0
+
+    @property
+    def map_to_odom(self) -> np.ndarray:
+        """The current ``T_map_odom``."""
+        return self._map_to_odom
+
+    def on_odom(self, stamp_ns: int, pose: np.ndarray) -> OdomResult:
+        """One odometry sample: maybe a keyframe; held loops it lets through.
+
+        Raises:
+            StampError: out-of-order or jumping odometry (the sample is ignored).
+        """
+        sample = self.gate.accept(StampedPose(int(stamp_ns), np.asarray(pose, np.float64)))
+        kf = self.selector.update(sample)
+        self._recent.append((sample, self.selector.travelled_m))
+        index = -1
+        if kf is not None:
+            index = self._add_keyframe(sample)
+        loops: list[LoopResult] = []
+        failed: list[StampError] = []
+        while self._pending and self._pending[0][0] <= sample.stamp_ns + self._tol_ns:
+            stamp, cands = self._pending.popleft()
+            try:
+                loops.append(self._loops(stamp, cands))
+            except StampError as exc:
+                failed.append(exc)
+        return OdomResult(sample.stamp_ns, self._map_to_odom @ sample.pose, self._map_to_odom,
+                          index, loops, failed)
+
+    def on_candidates(self, stamp_ns: int, candidates: list[LoopCandidate]
+                      ) -> LoopResult | None:
+        """One retrieval result (all candidates of one query).
+
+        Returns:
+            The result, or ``None`` when the message is held for odometry not yet seen.
+
+        Raises:
+            StampError: ``no_keyframe`` - its stamp matches no keyframe (nothing changes);
+                ``candidates_overflow`` - too many held messages (the oldest is dropped).
+        """
+        last = self.gate.last
+        if last is None or stamp_ns > last.stamp_ns + self._tol_ns:
+            self._pending.append((int(stamp_ns), list(candidates)))
+            if len(self._pending) > self._cfg.nodes.pending_candidates:
+                old, _ = self._pending.popleft()
+                self.overflow += 1
+                raise StampError("candidates_overflow", f"more than "
+                                 f"{self._cfg.nodes.pending_candidates} loop-candidate messages "
+                                 f"wait for odometry; dropped the one at {old * 1e-9:.6f} s")
+            return None
+        return self._loops(int(stamp_ns), list(candidates))
+
+    def _add_keyframe(self, sample: StampedPose) -> int:
+        index = self.graph.add_keyframe(sample.stamp_ns * 1e-9, sample.pose)
+        self._map_to_odom = self.graph.map_to_odom()
+        return index
+
+    def _keyframe_for(self, stamp_ns: int) -> int:
+        from lc2_core.posegraph.errors import UnknownKeyframeError
+
+        try:
+            return self.graph.keyframe_of(stamp_ns * 1e-9)
+        except UnknownKeyframeError as exc:
+            newest = self.graph.stamps[-1] if len(self.graph) else -np.inf
+            near = [(s, t) for s, t in self._recent
+                    if abs(s.stamp_ns - stamp_ns) <= self._tol_ns and s.stamp_ns * 1e-9 > newest]
+            if not near:
+                raise StampError("no_keyframe", str(exc)) from None
+            sample, travelled = min(near, key=lambda st: abs(st[0].stamp_ns - stamp_ns))
+            self.selector.force(sample, travelled)
+            return self._add_keyframe(sample)
+
+    def _loops(self, stamp_ns: int, candidates: list[LoopCandidate]) -> LoopResult:
+        if not candidates:
+            return LoopResult(stamp_ns, -1, [], self._map_to_odom)
+        k = self._keyframe_for(stamp_ns)
+        records = [self.graph.add_loop(c) for c in candidates]
+        self._map_to_odom = self.graph.map_to_odom()
+        return LoopResult(stamp_ns, k, records, self._map_to_odom)
+
+    def corrected_keyframes(self) -> np.ndarray:
+        """(N, 4, 4) corrected keyframe poses ``T_map_base``."""
+        return self.graph.poses() if len(self.graph) else np.zeros((0, 4, 4))
+
+    def latest(self) -> tuple[int, np.ndarray, np.ndarray]:
+        """Stamp (ns), corrected pose and ROS-order 6 x 6 covariance of the latest keyframe
+        (the covariance is the graph's marginal)."""
+        pose = self.graph.latest_pose()
+        cov = ros_pose_covariance(self.graph.latest_covariance(), pose)
+        return round(self.graph.stamps[-1] * 1e9), pose, cov

@@ -1,0 +1,64 @@
+"""lc2's pose-graph back-end: GTSAM Pose3 graph, loop rejection, batch and online.
+
+* :mod:`~lc2_core.posegraph.candidates` - :class:`LoopCandidate` and its CSV / JSON files.
+* :mod:`~lc2_core.posegraph.graph` - the graph (odometry, geotag variables, loop factors)
+  and :func:`solve` with the rejection methods (information, GNC, PCM, none).
+* :mod:`~lc2_core.posegraph.online` - :class:`OnlinePoseGraph` (iSAM2 per keyframe) with
+  save / reload of its state.
+* :mod:`~lc2_core.posegraph.g2o` - g2o 3-D pose graphs and false-loop injection.
+* :mod:`~lc2_core.posegraph.evaluate` - the evaluation behind ``lc2 eval loops``.
+"""
+
+from __future__ import annotations
+
+from lc2_core.posegraph.candidates import (
+    LoopCandidate,
+    candidates_from_ground_truth,
+    read_candidates,
+    write_candidates,
+)
+from lc2_core.posegraph.errors import (
+    CandidateFileError,
+    GraphStateError,
+    PoseGraphError,
+    UnknownKeyframeError,
+)
+from lc2_core.posegraph.g2o import inject_false_loops, read_g2o
+from lc2_core.posegraph.graph import (
+    METHODS,
+    GeotagLoop,
+    LoopDecision,
+    LoopEdge,
+    LoopGraph,
+    SolveResult,
+    build_geotag_graph,
+    candidates_to_loops,
+    gate_candidates,
+    solve,
+)
+from lc2_core.posegraph.online import LoopRecord, OnlinePoseGraph
+
+__all__ = [
+    "METHODS",
+    "CandidateFileError",
+    "GeotagLoop",
+    "GraphStateError",
+    "LoopCandidate",
+    "LoopDecision",
+    "LoopEdge",
+    "LoopGraph",
+    "LoopRecord",
+    "OnlinePoseGraph",
+    "PoseGraphError",
+    "SolveResult",
+    "UnknownKeyframeError",
+    "build_geotag_graph",
+    "candidates_from_ground_truth",
+    "candidates_to_loops",
+    "gate_candidates",
+    "inject_false_loops",
+    "read_candidates",
+    "read_g2o",
+    "solve",
+    "write_candidates",
+]

@@ -1,0 +1,271 @@
+"""Loop-rejection evaluation on a dataset session (the library behind ``lc2 eval loops``).
+
+For a query session (its odometry and ground truth) and loop candidates against a database
+session's geotags, :func:`evaluate_loops` solves lc2's graph once per rejection method and
+reports raw loop precision, precision / recall of the accepted loops, and ATE RMSE (after
+SE(3) alignment) of the odometry and of each corrected trajectory.
+
+A candidate is *true* when the ground-truth horizontal distance between the query keyframe
+and the database camera is within ``true_radius_m``.
+
+Candidates come from a file, from the encoder and database (:func:`model_candidates`:
+every image of the query session is a query; its scan's range crops are matched against
+the database session's disparity images, 3D-2D, best crop, top-k), or from ground truth
+with injected false loops (:func:`gt_candidates`, see
+:func:`~lc2_core.posegraph.candidates.candidates_from_ground_truth`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lc2_core.config import PoseGraphConfig
+from lc2_core.evaluation.trajectory_metrics import align_se3, ate_rmse
+from lc2_core.posegraph.candidates import LoopCandidate, candidates_from_ground_truth
+from lc2_core.posegraph.errors import PoseGraphError
+from lc2_core.posegraph.graph import (
+    LoopDecision,
+    SolveResult,
+    build_geotag_graph,
+    candidates_to_loops,
+    gate_candidates,
+    solve,
+)
+from lc2_core.trajectory import Trajectory, write_tum
+
+__all__ = ["LoopEvaluation", "evaluate_loops", "gt_candidates", "model_candidates",
+           "plot_loops", "write_report"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class LoopEvaluation:
+    """Result of :func:`evaluate_loops`.
+
+    Attributes:
+        stamps: (N,) keyframe stamps.
+        odom, gt: (N, 4, 4) keyframe odometry and ground truth.
+        candidates: every candidate; truth: (L,) bool, true loops.
+        gate: per candidate the pre-graph rejection reason or None.
+        results: method -> solve result (its decisions cover the gated-in candidates).
+        decisions: method -> one decision per candidate (gate rejections included).
+        source: where the candidates came from.
+    """
+
+    stamps: np.ndarray
+    odom: np.ndarray
+    gt: np.ndarray
+    candidates: list[LoopCandidate]
+    truth: np.ndarray
+    gate: list[str | None]
+    results: dict[str, SolveResult] = field(default_factory=dict)
+    decisions: dict[str, list[LoopDecision]] = field(default_factory=dict)
+    source: str = "file"
+
+    def summary(self) -> dict[str, Any]:
+        """The ``--json`` document (see ``lc2 eval loops``)."""
+        n = len(self.candidates)
+        n_true = int(self.truth.sum())
+        methods: dict[str, Any] = {}
+        for name, dec in self.decisions.items():
+            acc = np.array([d.accepted for d in dec], dtype=bool)
+            tp = int((acc & self.truth).sum())
+            methods[name] = {
+                "n_accepted": int(acc.sum()),
+                "n_true_accepted": tp,
+                "precision": tp / int(acc.sum()) if acc.any() else None,
+                "recall": tp / n_true if n_true else None,
+                "ate_rmse": ate_rmse(self.results[name].poses, self.gt),
+                "seconds": self.results[name].seconds,
+                "rounds": self.results[name].rounds,
+                "reasons": dict(Counter(d.reason for d in dec)),
+            }
+        return {"raw": {"n": n, "n_true": n_true, "precision": n_true / n if n else None},
+                "methods": methods, "ate_rmse_odom": ate_rmse(self.odom, self.gt),
+                "n_keyframes": len(self.stamps), "candidates": self.source}
+
+
+def candidate_truth(candidates: list[LoopCandidate], query_gt_xy: np.ndarray,
+                    db_gt_xy: np.ndarray, true_radius_m: float) -> np.ndarray:
+    """(L,) whether each candidate's database image lies within ``true_radius_m`` of its
+    query (ground truth, horizontal); ``query_gt_xy`` is per candidate."""
+    if not candidates:
+        return np.zeros(0, dtype=bool)
+    db = np.asarray(db_gt_xy)[[c.db_index for c in candidates]]
+    return np.linalg.norm(np.asarray(query_gt_xy) - db, axis=1) <= true_radius_m
+
+
+def evaluate_loops(stamps: np.ndarray, odom: np.ndarray, gt: np.ndarray,
+                   candidates: list[LoopCandidate], db_gt_xy: np.ndarray,
+                   cfg: PoseGraphConfig, *, methods: tuple[str, ...] = ("information", "gnc",
+                                                                         "pcm"),
+                   true_radius_m: float = 15.0, stamp_tolerance_s: float = 0.05,
+                   source: str = "file") -> LoopEvaluation:
+    """Solve the graph with each method and collect the per-loop decisions.
+
+    Args:
+        stamps, odom, gt: keyframe stamps (N,), odometry and ground-truth poses (N, 4, 4).
+        candidates: loop candidates (keyframes looked up by stamp / index).
+        db_gt_xy: (M, 2) ground-truth positions of the database images (for the truth).
+        cfg: the ``pose_graph`` section.
+        methods: rejection methods to compare.
+
+    Raises:
+        UnknownKeyframeError: a candidate for no keyframe; PoseGraphError: bad shapes.
+    """
+    stamps = np.asarray(stamps, dtype=np.float64)
+    if odom.shape != gt.shape or odom.shape != (len(stamps), 4, 4):
+        raise PoseGraphError(f"odometry {odom.shape}, ground truth {gt.shape} and "
+                             f"{len(stamps)} stamps disagree")
+    loops_all = candidates_to_loops(candidates, stamps, stamp_tolerance_s)
+    truth = candidate_truth(candidates, gt[[lp.keyframe for lp in loops_all], :2, 3],
+                            db_gt_xy, true_radius_m)
+    gate = gate_candidates(candidates, cfg)
+    used = [i for i, g in enumerate(gate) if g is None]
+    ev = LoopEvaluation(stamps, odom, gt, candidates, truth, gate, source=source)
+    for method in methods:
+        lg = build_geotag_graph(odom, [loops_all[i] for i in used], cfg)
+        res = solve(lg, cfg, method)
+        dec: list[LoopDecision] = [LoopDecision(False, g or "") for g in gate]
+        for i, d in zip(used, res.decisions, strict=True):
+            dec[i] = d
+        ev.results[method] = res
+        ev.decisions[method] = dec
+        log.info("%s: %d of %d loops accepted in %.2f s", method, int(res.accepted.sum()),
+                 len(used), res.seconds)
+    return ev
+
+
+def gt_candidates(ds: Any, session: str, db_session: str, *, false_ratio: float,
+                  seed: int = 0, positive_radius_m: float = 10.0,
+                  negative_radius_m: float = 25.0) -> list[LoopCandidate]:
+    """Ground-truth candidates for every image of ``session`` (its scan is the query)."""
+    s, db = ds.session(session), ds.session(db_session)
+    scans = np.asarray(s.image_scan_index)
+    return candidates_from_ground_truth(
+        np.asarray(s.scan_stamps)[scans], s.gt.positions[scans], db.camera_gt.positions,
+        db.geotags.xyz, db.geotags.yaw, false_ratio=false_ratio,
+        positive_radius_m=positive_radius_m, negative_radius_m=negative_radius_m, seed=seed,
+        query_indices=scans.tolist())
+
+
+def model_candidates(ds: Any, model: Any, session: str, db_session: str, *, top_k: int = 1,
+                     crops: int = 8, batch_size: int = 32) -> list[LoopCandidate]:
+    """Candidates from the encoders: the 3D-2D retrieval of lc2's relocalizer.
+
+    Each image of ``session`` is a query: its simultaneous scan's range crops are encoded and
+    compared (best crop) with the disparity descriptors of ``db_session``'s images; the
+    ``top_k`` nearest become candidates with their descriptor distance.
+    """
+    from lc2_core.evaluation.benchmark import scenario_distances
+    from lc2_core.train.data import load_places
+
+    qp = load_places(ds, [session], model, crops=crops)
+    dp = load_places(ds, [db_session], model, crops=1)
+    p, c, h, w = qp.ranges.shape
+    qd = model.range_encoder.encode(qp.ranges.reshape(p * c, h, w).astype(np.float32),
+                                    batch_size=batch_size).reshape(p, c, -1)
+    dd = model.disparity_encoder.encode(dp.disparity.astype(np.float32), batch_size=batch_size)
+    dist = scenario_distances(qd, dd, "3D", "2D")
+    s, db = ds.session(session), ds.session(db_session)
+    tags = db.geotags
+    out = []
+    for row, scan in enumerate(np.asarray(qp.scan)):
+        order = np.argsort(dist[row])[:top_k]
+        for rank, j in enumerate(order):
+            img = int(dp.image[j])
+            out.append(LoopCandidate(float(s.scan_stamps[scan]), int(scan), img,
+                                     *map(float, tags.xyz[img]), yaw=float(tags.yaw[img]),
+                                     distance=float(dist[row, j]), rank=rank))
+    return out
+
+
+def plot_loops(ev: LoopEvaluation, path: str | Path, title: str = "") -> None:
+    """PNG of the trajectories per method, accepted loops green and rejected red (Fig. 6)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(ev.results)
+    fig, axes = plt.subplots(1, len(names), figsize=(6 * len(names), 6), squeeze=False)
+    odom_aligned = ev.odom[:, :3, 3] @ align_se3(ev.odom[:, :3, 3], ev.gt[:, :3, 3])[:3, :3].T \
+        + align_se3(ev.odom[:, :3, 3], ev.gt[:, :3, 3])[:3, 3]
+    summary = ev.summary()["methods"]
+    kf = {i: lp for i, lp in enumerate(ev.candidates)}
+    index = {float(s): n for n, s in enumerate(ev.stamps)}
+    for ax, name in zip(axes[0], names, strict=True):
+        est = ev.results[name].poses[:, :3, 3]
+        for i, dec in enumerate(ev.decisions[name]):
+            c = kf[i]
+            k = c.query_index if c.query_index >= 0 else index.get(c.query_stamp, -1)
+            if k < 0:
+                continue
+            ax.plot([est[k, 0], c.x], [est[k, 1], c.y], color="tab:green" if dec.accepted
+                    else "tab:red", lw=0.6, alpha=0.7, zorder=1)
+        ax.plot(ev.gt[:, 0, 3], ev.gt[:, 1, 3], color="0.6", lw=2.5, label="ground truth",
+                zorder=2)
+        ax.plot(odom_aligned[:, 0], odom_aligned[:, 1], "--", color="tab:blue", lw=1,
+                label="odometry (aligned)", zorder=3)
+        ax.plot(est[:, 0], est[:, 1], color="k", lw=1.2, label="corrected", zorder=4)
+        m = summary[name]
+        prec = "n/a" if m["precision"] is None else f"{m['precision']:.2f}"
+        rec = "n/a" if m["recall"] is None else f"{m['recall']:.2f}"
+        ax.set_title(f"{name}: precision {prec}, recall {rec}, ATE {m['ate_rmse']:.2f} m")
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.legend(loc="best", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0, 1, 0.95) if title else None)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(ev: LoopEvaluation, out_dir: str | Path, title: str = "") -> list[Path]:
+    """TUM files (odometry, ground truth, one per method), the candidates with their
+    decisions (CSV) and the PNG; returns the paths written."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "odom.tum", out / "gt.tum"]
+    write_tum(paths[0], Trajectory(ev.stamps, ev.odom))
+    write_tum(paths[1], Trajectory(ev.stamps, ev.gt))
+    for name, res in ev.results.items():
+        p = out / f"corrected_{name}.tum"
+        write_tum(p, Trajectory(ev.stamps, res.poses))
+        paths.append(p)
+    import csv
+    import io
+
+    from lc2_core.io import atomic_write_text
+
+    buf = io.StringIO()
+    wr = csv.writer(buf, lineterminator="\n")
+    names = list(ev.decisions)
+    wr.writerow(["query_stamp", "query_index", "db_index", "distance", "true",
+                 *[f"{n}_{k}" for n in names for k in ("accepted", "reason", "residual")]])
+    for i, c in enumerate(ev.candidates):
+        row: list[Any] = [f"{c.query_stamp:.9f}", c.query_index, c.db_index,
+                          "" if math.isnan(c.distance) else f"{c.distance:.6f}",
+                          int(ev.truth[i])]
+        for n in names:
+            d = ev.decisions[n][i]
+            row += [int(d.accepted), d.reason, "" if math.isnan(d.residual)
+                    else f"{d.residual:.3f}"]
+        wr.writerow(row)
+    atomic_write_text(out / "loops.csv", buf.getvalue())
+    paths.append(out / "loops.csv")
+    plot_loops(ev, out / "loops.png", title)
+    paths.append(out / "loops.png")
+    return paths

@@ -1,0 +1,783 @@
+"""The GTSAM Pose3 graph of lc2 and its loop-rejection methods (paper section III-D).
+
+A :class:`LoopGraph` is a problem: the *fixed* factors (odometry between-factors, the weak
+anchor prior on the first keyframe, the priors tying geotag variables to their geotags), the
+initial values, and the loop edges to be judged. Two builders make one:
+
+* :func:`build_geotag_graph` - lc2's graph: keyframe variables ``x<i>`` (Pose3) chained by
+  odometry (sigma ``odom_sigma``, variance 1e-2), one geotag variable ``g<j>`` per matched
+  database image tied to its geotag (``geotag_sigma``), and a loop factor ``x<i> - g<j>``
+  with the large ``loop_sigma`` (variance 1e4). A position-only loop (geotags have no
+  reliable heading) has a Point3 geotag and the world-frame residual ``t_i - g_j`` (a
+  Pose3 between-factor with a free rotation would couple the unknown rotation into the
+  translation residual through the Pose3 logmap); a full-pose loop (geotag yaw known and
+  ``loop_position_only`` false) has a Pose3 geotag and a between-factor with
+  ``loop_rot_sigma``.
+* :func:`lc2_core.posegraph.g2o.read_g2o` - any relative-pose graph (loops between poses).
+
+:func:`solve` runs one rejection method and returns the corrected poses and one
+:class:`LoopDecision` per loop:
+
+* ``information`` (the paper's): optimise with robust loops (Levenberg-Marquardt), then per
+  loop the marginal covariance of its two variables gives the covariance of its residual
+  with the loop left out; the studentised squared residual ``d2`` sets the loop's robust
+  weight ``w = 1 / (1 + d2 / c2)`` and so its information ``w * Sigma_loop^-1``; loops whose
+  information-diagonal L2 norm is below tau are rejected (automatic tau: half the loop's
+  nominal norm, i.e. ``d2 > c2``). Re-optimise with the accepted ones; repeat until the set
+  is stable. ``c2`` is ``(loop_inlier_radius_m / loop_sigma)^2`` for geotag loops and the
+  chi-square quantile for relative-pose loops.
+* ``gnc``: GTSAM's graduated non-convexity with the truncated-least-squares loss, odometry
+  and priors as known inliers, the same inlier threshold ``c2``. GTSAM's GNC must clone
+  factors, which Python factors cannot, so it runs on the equivalent graph with each
+  position-only loop's geotag folded into a translation prior on its keyframe (sigma
+  ``sqrt(loop_sigma^2 + geotag_sigma^2)`` per axis); the accepted loops are then solved in
+  the graph proper.
+* ``pcm``: pairwise consistency maximisation - two loops are consistent when the odometry
+  between their keyframes agrees with their targets within the inlier scale plus a drift
+  allowance; the largest consistent set (greedy maximum clique) is kept.
+* ``none``: every loop accepted.
+
+A descriptor-distance gate and a rank gate run before any method.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import gtsam
+import numpy as np
+from scipy.stats import chi2
+
+from lc2_core.config import PoseGraphConfig
+from lc2_core.geometry import se3_inverse
+from lc2_core.posegraph.candidates import LoopCandidate
+from lc2_core.posegraph.errors import PoseGraphError, UnknownKeyframeError
+
+__all__ = [
+    "FREE_ROT_SIGMA",
+    "FREE_Z_SCALE",
+    "METHODS",
+    "GeotagLoop",
+    "LoopDecision",
+    "LoopEdge",
+    "LoopGraph",
+    "SolveResult",
+    "align_4dof",
+    "build_geotag_graph",
+    "candidates_to_loops",
+    "chi2_threshold",
+    "gate_candidates",
+    "geotag_key",
+    "keyframe_key",
+    "loop_factor",
+    "optimize",
+    "solve",
+    "studentized_d2",
+]
+
+log = logging.getLogger(__name__)
+
+#: Rotation sigma (rad) of an unconstrained rotation (a geotag prior without heading).
+FREE_ROT_SIGMA = 100.0
+
+#: Without ``loop_use_altitude`` a loop's height sigma is this times ``loop_sigma``.
+FREE_Z_SCALE = 10.0
+
+METHODS = ("information", "gnc", "pcm", "none")
+
+
+def keyframe_key(i: int) -> int:
+    """GTSAM key of keyframe ``i``."""
+    return gtsam.symbol("x", int(i))
+
+
+def geotag_key(j: int) -> int:
+    """GTSAM key of the geotag variable of database image ``j``."""
+    return gtsam.symbol("g", int(j))
+
+
+def chi2_threshold(probability: float, dof: int) -> float:
+    """Chi-square quantile: the inlier threshold of relative-pose loops."""
+    return float(chi2.ppf(probability, dof))
+
+
+def _point_loop_error(this: gtsam.CustomFactor, values: gtsam.Values,
+                      jacobians: list[np.ndarray] | None) -> np.ndarray:
+    """World-frame residual ``t_x - g`` of a position-only loop (Pose3 x, Point3 g)."""
+    keys = this.keys()
+    pose = values.atPose3(keys[0])
+    err = pose.translation() - values.atPoint3(keys[1])
+    if jacobians is not None:
+        jx = np.zeros((3, 6))
+        jx[:, 3:] = pose.rotation().matrix()
+        jacobians[0] = jx
+        jacobians[1] = -np.eye(3)
+    return err
+
+
+@dataclass(frozen=True)
+class LoopEdge:
+    """One loop constraint of a :class:`LoopGraph`.
+
+    Attributes:
+        kind: ``point`` (keyframe to a Point3 geotag, world-frame position residual) or
+            ``pose`` (Pose3 between-factor to a Pose3 geotag or another keyframe).
+        key_a: GTSAM key of the query keyframe.
+        key_b: GTSAM key of the target.
+        measurement: (4, 4) ``T_a_b`` measured (``pose`` only; identity for ``point``).
+        covariance: measurement covariance, (3, 3) for ``point``, (6, 6) in GTSAM tangent
+            order (rotation, translation) for ``pose``.
+        threshold_d2: inlier threshold ``c2`` on the studentised squared residual.
+        index_a: keyframe index of ``key_a``.
+        index_b: keyframe index of ``key_b`` for loops between keyframes, -1 otherwise.
+        target_xyz: (3,) geotag position for geotag loops, None otherwise.
+        target_sigma: sigma of the geotag prior (0 for loops between keyframes).
+    """
+
+    kind: str
+    key_a: int
+    key_b: int
+    measurement: np.ndarray
+    covariance: np.ndarray
+    threshold_d2: float
+    index_a: int
+    index_b: int = -1
+    target_xyz: np.ndarray | None = None
+    target_sigma: float = 0.0
+
+    def noise(self) -> gtsam.noiseModel.Base:
+        """The Gaussian noise model of the measurement."""
+        cov = self.covariance
+        if np.count_nonzero(cov - np.diag(np.diag(cov))) == 0:
+            return gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diag(cov)))
+        return gtsam.noiseModel.Gaussian.Covariance(cov)
+
+    @property
+    def nominal_information(self) -> np.ndarray:
+        """Diagonal of the measurement information."""
+        return np.diag(np.linalg.inv(self.covariance))
+
+    @property
+    def inlier_scale(self) -> float:
+        """Translation residual (metres) at the inlier threshold, for PCM tolerances."""
+        var = self.covariance[0, 0] if self.kind == "point" else float(
+            np.min(np.diag(self.covariance)[3:]))
+        dof = 3 if self.kind == "point" else 6
+        return math.sqrt(self.threshold_d2 * var * 3.0 / dof)
+
+
+def _robust(base: gtsam.noiseModel.Base, kernel: str, width: float) -> gtsam.noiseModel.Base:
+    if kernel == "huber":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(width),
+                                              base)
+    if kernel == "cauchy":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(width),
+                                              base)
+    if kernel == "none":
+        return base
+    raise PoseGraphError(f"unknown loop kernel {kernel!r} (huber, cauchy or none)")
+
+
+def loop_factor(edge: LoopEdge, kernel: str = "none", width: float = 1.0
+                ) -> gtsam.NonlinearFactor:
+    """The factor of a loop, optionally with a robust kernel of ``width`` (whitened units).
+
+    Raises:
+        PoseGraphError: unknown kernel name.
+    """
+    model = _robust(edge.noise(), kernel, width)
+    if edge.kind == "point":
+        return gtsam.CustomFactor(model, [edge.key_a, edge.key_b], _point_loop_error)
+    return gtsam.BetweenFactorPose3(edge.key_a, edge.key_b, gtsam.Pose3(edge.measurement),
+                                    model)
+
+
+def _gnc_factor(edge: LoopEdge) -> gtsam.NonlinearFactor:
+    """A clonable equivalent of the loop for GTSAM's GNC (geotag folded into a prior)."""
+    if edge.kind == "point":
+        assert edge.target_xyz is not None
+        sigmas = np.sqrt(np.diag(edge.covariance) + edge.target_sigma ** 2)
+        return gtsam.PoseTranslationPrior3D(edge.key_a, edge.target_xyz,
+                                            gtsam.noiseModel.Diagonal.Sigmas(sigmas))
+    return loop_factor(edge)
+
+
+@dataclass
+class LoopGraph:
+    """A pose-graph problem: fixed factors, initial values and the loops to judge.
+
+    Attributes:
+        odometry: the anchor prior and the odometry between-factors.
+        priors: the priors tying geotag variables to their geotags (empty for g2o graphs).
+        initial: initial values of every variable.
+        keyframe_keys: keys of the keyframe chain, in order.
+        odom_poses: (N, 4, 4) odometry poses of the chain (its own frame), for PCM.
+        loops: the loop edges.
+    """
+
+    odometry: gtsam.NonlinearFactorGraph
+    priors: gtsam.NonlinearFactorGraph
+    initial: gtsam.Values
+    keyframe_keys: list[int]
+    odom_poses: np.ndarray
+    loops: list[LoopEdge] = field(default_factory=list)
+
+    @property
+    def fixed(self) -> gtsam.NonlinearFactorGraph:
+        """Every factor that is never rejected."""
+        graph = gtsam.NonlinearFactorGraph(self.odometry)
+        graph.push_back(self.priors)
+        return graph
+
+    @property
+    def path_length(self) -> np.ndarray:
+        """(N,) travelled distance along the odometry at each keyframe."""
+        steps = np.linalg.norm(np.diff(self.odom_poses[:, :3, 3], axis=0), axis=1)
+        return np.concatenate([[0.0], np.cumsum(steps)])
+
+    def graph_with(self, active: np.ndarray, kernel: str = "none",
+                   width: float = 1.0) -> gtsam.NonlinearFactorGraph:
+        """Fixed factors plus the loops where ``active`` is true."""
+        graph = self.fixed
+        for edge, on in zip(self.loops, active, strict=True):
+            if on:
+                graph.add(loop_factor(edge, kernel, width))
+        return graph
+
+    def poses(self, values: gtsam.Values) -> np.ndarray:
+        """(N, 4, 4) keyframe poses from values."""
+        return np.stack([values.atPose3(k).matrix() for k in self.keyframe_keys])
+
+
+@dataclass(frozen=True)
+class LoopDecision:
+    """The verdict on one loop.
+
+    Attributes:
+        accepted: kept in the final graph.
+        reason: ``accepted``, ``rank`` (not among the top matches used), ``descriptor_gate``,
+            ``low_information`` (information test), ``gnc_outlier``, ``pcm_inconsistent``.
+        residual: norm of the loop's residual at the final solution, unwhitened (metres
+            for position-only loops).
+        chi2: whitened squared residual at the final solution.
+        d2: studentised squared residual (information method; NaN otherwise).
+        info_norm: L2 norm of the diagonal of the loop's information after the test
+            (information method; NaN otherwise).
+        tau: the threshold ``info_norm`` was compared with (NaN when not tested).
+        weight: the method's weight (information ``w``, GNC weight, PCM 1/0).
+    """
+
+    accepted: bool
+    reason: str
+    residual: float = math.nan
+    chi2: float = math.nan
+    d2: float = math.nan
+    info_norm: float = math.nan
+    tau: float = math.nan
+    weight: float = math.nan
+
+    def to_dict(self) -> dict[str, object]:
+        """JSON-ready dict (NaN as None)."""
+        out: dict[str, object] = {"accepted": self.accepted, "reason": self.reason}
+        for k in ("residual", "chi2", "d2", "info_norm", "tau", "weight"):
+            v = getattr(self, k)
+            out[k] = None if math.isnan(v) else float(v)
+        return out
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """Output of :func:`solve`.
+
+    Attributes:
+        method: the rejection method used.
+        poses: (N, 4, 4) corrected keyframe poses (map frame).
+        values: the final GTSAM values (every variable).
+        decisions: one per loop of the graph, in order.
+        rounds: optimise / test rounds run.
+        seconds: wall time of the solve.
+    """
+
+    method: str
+    poses: np.ndarray
+    values: gtsam.Values
+    decisions: list[LoopDecision]
+    rounds: int
+    seconds: float
+
+    @property
+    def accepted(self) -> np.ndarray:
+        """(L,) bool mask of accepted loops."""
+        return np.array([d.accepted for d in self.decisions], dtype=bool)
+
+
+# --------------------------------------------------------------------------- building
+
+
+@dataclass(frozen=True)
+class GeotagLoop:
+    """A loop of lc2's graph: keyframe ``keyframe`` matched to database image ``db_index``."""
+
+    keyframe: int
+    db_index: int
+    xyz: np.ndarray
+    yaw: float = math.nan
+
+
+def gate_candidates(candidates: list[LoopCandidate], cfg: PoseGraphConfig
+                    ) -> list[str | None]:
+    """The pre-graph gates: rank (``rank >= loop_top_k``) and descriptor distance.
+
+    Returns:
+        Per candidate the rejection reason, or None when it passes.
+    """
+    out: list[str | None] = []
+    for c in candidates:
+        if c.rank >= cfg.loop_top_k:
+            out.append("rank")
+        elif (cfg.max_descriptor_distance > 0 and not math.isnan(c.distance)
+              and c.distance > cfg.max_descriptor_distance):
+            out.append("descriptor_gate")
+        else:
+            out.append(None)
+    return out
+
+
+def candidates_to_loops(candidates: list[LoopCandidate], keyframe_stamps: np.ndarray,
+                        tolerance_s: float = 0.05) -> list[GeotagLoop]:
+    """Resolve each candidate's keyframe (by index when given, else by nearest stamp).
+
+    Raises:
+        UnknownKeyframeError: a stamp farther than ``tolerance_s`` from every keyframe, or an
+            index out of range (or whose stamp disagrees with the candidate's).
+    """
+    stamps = np.asarray(keyframe_stamps, dtype=np.float64)
+    out = []
+    for c in candidates:
+        if len(stamps) == 0:
+            raise UnknownKeyframeError(f"loop at t={c.query_stamp:.6f}: graph has no keyframes",
+                                       c.query_stamp)
+        if c.query_index >= 0:
+            if (c.query_index >= len(stamps)
+                    or abs(stamps[c.query_index] - c.query_stamp) > tolerance_s):
+                raise UnknownKeyframeError(
+                    f"loop names keyframe {c.query_index} at t={c.query_stamp:.6f}, which the "
+                    f"graph ({len(stamps)} keyframes) does not have", c.query_stamp)
+            i = c.query_index
+        else:
+            i = int(np.argmin(np.abs(stamps - c.query_stamp)))
+            if abs(stamps[i] - c.query_stamp) > tolerance_s:
+                raise UnknownKeyframeError(
+                    f"no keyframe within {tolerance_s} s of loop stamp {c.query_stamp:.6f} "
+                    f"(nearest {stamps[i]:.6f})", c.query_stamp)
+        out.append(GeotagLoop(i, c.db_index, c.xyz, c.yaw))
+    return out
+
+
+def align_4dof(src: np.ndarray, dst: np.ndarray, inlier_m: float, iterations: int = 200,
+               seed: int = 0) -> np.ndarray:
+    """Robust yaw + translation transform ``T`` with ``dst ~ T @ src`` (RANSAC, then LS).
+
+    Initialises a geotag graph: the odometry frame's pose in the map from the loop
+    correspondences (keyframe odometry position -> geotag). Fewer than two usable points
+    give the identity.
+
+    Args:
+        src, dst: (K, 3) corresponding points.
+        inlier_m: horizontal distance for a correspondence to count as an inlier.
+
+    Returns:
+        (4, 4) transform.
+    """
+    src = np.asarray(src, dtype=np.float64).reshape(-1, 3)
+    dst = np.asarray(dst, dtype=np.float64).reshape(-1, 3)
+    if len(src) < 2:
+        return np.eye(4)
+    rng = np.random.default_rng(seed)
+
+    def fit(idx: np.ndarray) -> np.ndarray:
+        a, b = src[idx, :2], dst[idx, :2]
+        ca, cb = a.mean(0), b.mean(0)
+        h = (a - ca).T @ (b - cb)
+        yaw = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
+        c, s = math.cos(yaw), math.sin(yaw)
+        rot = np.array([[c, -s], [s, c]])
+        t = np.eye(4)
+        t[:2, :2] = rot
+        t[:2, 3] = cb - rot @ ca
+        t[2, 3] = float(np.median(dst[idx, 2] - src[idx, 2]))
+        return t
+
+    def inliers(t: np.ndarray) -> np.ndarray:
+        pred = src[:, :2] @ t[:2, :2].T + t[:2, 3]
+        return np.linalg.norm(pred - dst[:, :2], axis=1) <= inlier_m
+
+    best = np.zeros(len(src), dtype=bool)
+    for _ in range(iterations):
+        i, j = rng.choice(len(src), size=2, replace=False)
+        if np.linalg.norm(src[i, :2] - src[j, :2]) < 1e-6:
+            continue
+        mask = inliers(fit(np.array([i, j])))
+        if mask.sum() > best.sum():
+            best = mask
+    if best.sum() < 2:
+        return np.eye(4)
+    t = fit(np.flatnonzero(best))
+    refined = inliers(t)
+    return fit(np.flatnonzero(refined)) if refined.sum() >= 2 else t
+
+
+def build_geotag_graph(odom_poses: np.ndarray, loops: list[GeotagLoop], cfg: PoseGraphConfig,
+                       *, initial_map_odom: np.ndarray | None = None) -> LoopGraph:
+    """lc2's graph from keyframe odometry and geotag loops.
+
+    Args:
+        odom_poses: (N, 4, 4) ``T_odom_base`` of the keyframes, in order.
+        loops: loops (keyframe index, database image, geotag).
+        cfg: the ``pose_graph`` section.
+        initial_map_odom: initial ``T_map_odom``; default: a robust 4-DoF fit of the loops'
+            keyframes onto their geotags (identity with fewer than two loops).
+
+    Raises:
+        PoseGraphError: bad pose array.
+        UnknownKeyframeError: a loop's keyframe is out of range.
+    """
+    odom = np.asarray(odom_poses, dtype=np.float64)
+    if odom.ndim != 3 or odom.shape[1:] != (4, 4) or len(odom) == 0:
+        raise PoseGraphError(f"odometry must be N x 4 x 4 with N >= 1, got {odom.shape}")
+    if not np.all(np.isfinite(odom)):
+        raise PoseGraphError("odometry poses are not finite")
+    n = len(odom)
+    for lp in loops:
+        if not 0 <= lp.keyframe < n:
+            raise UnknownKeyframeError(f"loop names keyframe {lp.keyframe}; graph has {n}")
+    if initial_map_odom is None:
+        initial_map_odom = align_4dof(np.array([odom[lp.keyframe, :3, 3] for lp in loops]),
+                                      np.array([lp.xyz for lp in loops]),
+                                      inlier_m=4.0 * cfg.loop_inlier_radius_m)
+    init_poses = np.asarray(initial_map_odom) @ odom
+    odometry = gtsam.NonlinearFactorGraph()
+    priors = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    keys = [keyframe_key(i) for i in range(n)]
+    for k, p in zip(keys, init_poses, strict=True):
+        values.insert(k, gtsam.Pose3(p))
+    anchor = gtsam.noiseModel.Diagonal.Sigmas(np.array([cfg.anchor_rot_sigma] * 3
+                                                       + [cfg.anchor_sigma_m] * 3))
+    odometry.add(gtsam.PriorFactorPose3(keys[0], gtsam.Pose3(init_poses[0]), anchor))
+    odo = gtsam.noiseModel.Isotropic.Sigma(6, cfg.odom_sigma)
+    rel = se3_inverse(odom[:-1]) @ odom[1:]
+    for i in range(n - 1):
+        odometry.add(gtsam.BetweenFactorPose3(keys[i], keys[i + 1], gtsam.Pose3(rel[i]), odo))
+    c2 = (cfg.loop_inlier_radius_m / cfg.loop_sigma) ** 2
+    edges = []
+    seen: set[int] = set()
+    for lp in loops:
+        full = not cfg.loop_position_only and math.isfinite(lp.yaw)
+        g = geotag_key(lp.db_index)
+        xyz = np.asarray(lp.xyz, dtype=np.float64)
+        if lp.db_index not in seen:
+            seen.add(lp.db_index)
+            if full:
+                prior = gtsam.Pose3(gtsam.Rot3.Yaw(lp.yaw), xyz)
+                sig = np.array([cfg.loop_rot_sigma] * 3 + [cfg.geotag_sigma] * 3)
+                priors.add(gtsam.PriorFactorPose3(g, prior,
+                                                  gtsam.noiseModel.Diagonal.Sigmas(sig)))
+                values.insert(g, prior)
+            else:
+                priors.add(gtsam.PriorFactorPoint3(
+                    g, xyz, gtsam.noiseModel.Isotropic.Sigma(3, cfg.geotag_sigma)))
+                values.insert(g, xyz)
+        z_var = cfg.loop_sigma ** 2 if cfg.loop_use_altitude else (
+            FREE_Z_SCALE * cfg.loop_sigma) ** 2
+        if full:
+            cov = np.diag([cfg.loop_rot_sigma ** 2] * 3 + [cfg.loop_sigma ** 2] * 2 + [z_var])
+            edges.append(LoopEdge("pose", keyframe_key(lp.keyframe), g, np.eye(4), cov,
+                                  c2 * 2.0, lp.keyframe, -1, xyz, cfg.geotag_sigma))
+        else:
+            edges.append(LoopEdge("point", keyframe_key(lp.keyframe), g, np.eye(4),
+                                  np.diag([cfg.loop_sigma ** 2] * 2 + [z_var]), c2,
+                                  lp.keyframe, -1, xyz, cfg.geotag_sigma))
+    return LoopGraph(odometry, priors, values, keys, odom, edges)
+
+
+# --------------------------------------------------------------------------- solving
+
+
+def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values,
+             max_iterations: int = 100) -> gtsam.Values:
+    """Levenberg-Marquardt from ``initial``."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(1e-6)
+    params.setAbsoluteErrorTol(1e-9)
+    return gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+
+
+def _kernel_width(lg: LoopGraph) -> float:
+    return math.sqrt(float(np.median([e.threshold_d2 for e in lg.loops]))) if lg.loops else 1.0
+
+
+def _loop_error(edge: LoopEdge, values: gtsam.Values) -> np.ndarray:
+    """Unwhitened residual vector of a loop at ``values``."""
+    if edge.kind == "point":
+        return values.atPose3(edge.key_a).translation() - values.atPoint3(edge.key_b)
+    rel = values.atPose3(edge.key_a).between(values.atPose3(edge.key_b))
+    return gtsam.Pose3.Logmap(gtsam.Pose3(edge.measurement).between(rel))
+
+
+def _residuals(lg: LoopGraph, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+    """Residual norm (translation part for pose loops) and whitened chi2 of every loop."""
+    res = np.zeros(len(lg.loops))
+    c2 = np.zeros(len(lg.loops))
+    for n, e in enumerate(lg.loops):
+        err = _loop_error(e, values)
+        res[n] = float(np.linalg.norm(err if e.kind == "point" else err[3:]))
+        c2[n] = float(err @ np.linalg.solve(e.covariance, err))
+    return res, c2
+
+
+def _joint_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
+                     ) -> Callable[[list[int]], np.ndarray]:
+    """``keys -> joint marginal covariance`` (blocks in ``keys`` order) at ``values``.
+
+    GTSAM's Marginals (Cholesky) first; a graph with a very wide range of uncertainty (long
+    stretches without loops) makes Cholesky report an indeterminate system, and then the
+    marginals come from iSAM2 with QR factorisation, which copes.
+    """
+    try:
+        marginals = gtsam.Marginals(graph, values)
+    except RuntimeError:
+        params = gtsam.ISAM2Params()
+        params.setFactorization("QR")
+        isam = gtsam.ISAM2(params)
+        isam.update(graph, values)
+
+        def from_isam(keys: list[int]) -> np.ndarray:
+            jm = isam.jointMarginalCovariance(keys)
+            return np.block([[jm.at(k1, k2) for k2 in keys] for k1 in keys])
+        return from_isam
+
+    def from_marginals(keys: list[int]) -> np.ndarray:
+        jm = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
+        return np.block([[jm.at(k1, k2) for k2 in keys] for k1 in keys])
+    return from_marginals
+
+
+def _studentized(lg: LoopGraph, values: gtsam.Values, graph: gtsam.NonlinearFactorGraph,
+                 active: np.ndarray, kernel: str, width: float) -> np.ndarray:
+    """Studentised squared residual of every loop (the loop left out), from the marginals.
+
+    With ``M = A P A^T`` (whitened Jacobian ``A`` of the loop, joint marginal ``P`` of its
+    two variables in the graph where the loop has weight ``w``) the prediction covariance
+    without the loop is ``M0 = M (I - w M)^-1``; the residual ``e`` at the solution relates
+    to the innovation by ``nu = (I + w M0) e``, and ``d2 = nu^T (I + M0)^-1 nu``.
+    """
+    joint = _joint_marginals(graph, values)
+    est = None
+    if kernel == "huber":
+        est = gtsam.noiseModel.mEstimator.Huber.Create(width)
+    elif kernel == "cauchy":
+        est = gtsam.noiseModel.mEstimator.Cauchy.Create(width)
+    out = np.zeros(len(lg.loops))
+    for n, e in enumerate(lg.loops):
+        jf = loop_factor(e).linearize(values)
+        a, b = jf.jacobian()
+        keys = list(jf.keys())
+        p = joint(keys)
+        w = 0.0
+        if active[n]:
+            w = 1.0 if est is None else float(est.weight(float(np.linalg.norm(b))))
+        out[n] = studentized_d2(a @ p @ a.T, -b, w)
+    return out
+
+
+def studentized_d2(m: np.ndarray, e: np.ndarray, w: float) -> float:
+    """Studentised squared residual of a loop from its posterior prediction covariance.
+
+    Args:
+        m: whitened prediction covariance ``A P A^T`` of the loop in a graph where it has
+            weight ``w`` (0: not in the graph).
+        e: whitened residual at that graph's solution.
+        w: the loop's weight there.
+    """
+    eye = np.eye(len(e))
+    if w > 0:
+        x = eye - w * m
+        evals, evecs = np.linalg.eigh(0.5 * (x + x.T))
+        m0 = m @ (evecs / np.maximum(evals, 1e-6)) @ evecs.T
+        nu = (eye + w * m0) @ e
+    else:
+        m0, nu = m, e
+    return float(nu @ np.linalg.solve(eye + 0.5 * (m0 + m0.T), nu))
+
+
+def _information(lg: LoopGraph, cfg: PoseGraphConfig
+                 ) -> tuple[gtsam.Values, list[LoopDecision], int]:
+    width = _kernel_width(lg)
+    kernel = cfg.loop_kernel
+    thr = np.array([e.threshold_d2 for e in lg.loops])
+    active = np.ones(len(lg.loops), dtype=bool)
+    values = lg.initial
+    d2 = np.zeros(len(lg.loops))
+    rounds = 0
+    while rounds < cfg.rejection_rounds:
+        rounds += 1
+        graph = lg.graph_with(active, kernel, width)
+        values = optimize(graph, values, cfg.max_iterations)
+        d2 = _studentized(lg, values, graph, active, kernel, width)
+        new_active = d2 <= thr
+        log.debug("information round %d: %d -> %d loops", rounds, active.sum(),
+                  new_active.sum())
+        if np.array_equal(new_active, active):
+            break
+        active = new_active
+    values = optimize(lg.graph_with(active), values, cfg.max_iterations)
+    res, c2 = _residuals(lg, values)
+    decisions = []
+    for n, e in enumerate(lg.loops):
+        nominal = float(np.linalg.norm(e.nominal_information))
+        w = 1.0 / (1.0 + d2[n] / e.threshold_d2)
+        tau = cfg.information_threshold or 0.5 * nominal
+        decisions.append(LoopDecision(bool(active[n]),
+                                      "accepted" if active[n] else "low_information",
+                                      res[n], c2[n], float(d2[n]), w * nominal, tau, w))
+    return values, decisions, rounds
+
+
+def _gnc(lg: LoopGraph, cfg: PoseGraphConfig) -> tuple[gtsam.Values, list[LoopDecision], int]:
+    graph = gtsam.NonlinearFactorGraph(lg.odometry)
+    n_fixed = graph.size()
+    for e in lg.loops:
+        graph.add(_gnc_factor(e))
+    initial = gtsam.Values()
+    for k in graph.keyVector():
+        initial.insert(k, lg.initial.atPose3(k))
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setMaxIterations(cfg.max_iterations)
+    params = gtsam.GncLMParams(lm)
+    params.setLossType(gtsam.GncLossType.TLS)
+    params.setKnownInliers(list(range(n_fixed)))
+    opt = gtsam.GncLMOptimizer(graph, initial, params)
+    opt.setInlierCostThresholds(0.5 * _kernel_width(lg) ** 2)
+    gnc_values = opt.optimize()
+    weights = np.asarray(opt.getWeights())[n_fixed:]
+    active = weights > 0.5
+    start = gtsam.Values(lg.initial)
+    start.update(gnc_values)
+    values = optimize(lg.graph_with(active), start, cfg.max_iterations)
+    res, c2 = _residuals(lg, values)
+    decisions = [LoopDecision(bool(a), "accepted" if a else "gnc_outlier", res[n], c2[n],
+                              weight=float(weights[n]))
+                 for n, a in enumerate(active)]
+    return values, decisions, 1
+
+
+def _pcm_adjacency(lg: LoopGraph, cfg: PoseGraphConfig) -> np.ndarray:
+    """(L, L) pairwise consistency of the loops with the odometry."""
+    n = len(lg.loops)
+    s = lg.path_length
+    ia = np.array([e.index_a for e in lg.loops])
+    radius = np.array([e.inlier_scale for e in lg.loops])
+    if all(e.target_xyz is not None for e in lg.loops):
+        # Geotag loops: the horizontal distance between two loops' keyframes (odometry) must
+        # match the one between their geotags (rotation-free, so no heading is needed).
+        p = lg.odom_poses[ia, :2, 3]
+        g = np.stack([np.asarray(e.target_xyz)[:2] for e in lg.loops])
+        d_odom = np.linalg.norm(p[:, None] - p[None], axis=2)
+        d_geo = np.linalg.norm(g[:, None] - g[None], axis=2)
+        tol = radius[:, None] + radius[None] + cfg.pcm_drift * np.abs(s[ia][:, None]
+                                                                       - s[ia][None])
+        adj = np.abs(d_odom - d_geo) <= tol
+    else:
+        # Loops between keyframes: the cycle loop_i, odometry a_i -> a_k, loop_k^-1,
+        # odometry b_k -> b_i must close (its translation within the tolerance).
+        ib = np.array([e.index_b for e in lg.loops])
+        odom = lg.odom_poses
+        z = np.stack([e.measurement for e in lg.loops])
+        zi = se3_inverse(z)
+        adj = np.zeros((n, n), dtype=bool)
+        for i in range(n):
+            t_a = se3_inverse(odom[ia[i]])[None] @ odom[ia]
+            t_b = se3_inverse(odom[ib]) @ odom[ib[i]][None]
+            cyc = zi[i][None] @ t_a @ z @ t_b
+            tol = radius[i] + radius + cfg.pcm_drift * (np.abs(s[ia[i]] - s[ia])
+                                                        + np.abs(s[ib[i]] - s[ib]))
+            adj[i] = np.linalg.norm(cyc[:, :3, 3], axis=1) <= tol
+    adj = adj & adj.T
+    np.fill_diagonal(adj, True)
+    return adj
+
+
+def _max_clique(adj: np.ndarray, starts: int = 64) -> np.ndarray:
+    """Greedy maximum clique (PCM's heuristic): grow cliques from high-degree vertices."""
+    n = len(adj)
+    best = np.zeros(n, dtype=bool)
+    deg = adj.sum(1)
+    for v in np.argsort(-deg, kind="stable")[:starts]:
+        if deg[v] <= best.sum():
+            break
+        clique = np.zeros(n, dtype=bool)
+        clique[v] = True
+        cand = adj[v].copy()
+        cand[v] = False
+        while cand.any():
+            idx = np.flatnonzero(cand)
+            u = idx[int(np.argmax(adj[np.ix_(idx, idx)].sum(1)))]
+            clique[u] = True
+            cand &= adj[u]
+            cand[u] = False
+        if clique.sum() > best.sum():
+            best = clique
+    return best
+
+
+def _pcm(lg: LoopGraph, cfg: PoseGraphConfig) -> tuple[gtsam.Values, list[LoopDecision], int]:
+    active = _max_clique(_pcm_adjacency(lg, cfg))
+    values = optimize(lg.graph_with(active), lg.initial, cfg.max_iterations)
+    res, c2 = _residuals(lg, values)
+    decisions = [LoopDecision(bool(a), "accepted" if a else "pcm_inconsistent", res[n], c2[n],
+                              weight=float(a)) for n, a in enumerate(active)]
+    return values, decisions, 1
+
+
+def solve(lg: LoopGraph, cfg: PoseGraphConfig,
+          method: Literal["information", "gnc", "pcm", "none"] | str | None = None
+          ) -> SolveResult:
+    """Optimise the graph with one rejection method.
+
+    Args:
+        lg: the problem.
+        cfg: the ``pose_graph`` section.
+        method: information, gnc, pcm or none (default ``cfg.rejection``).
+
+    Raises:
+        PoseGraphError: unknown method.
+    """
+    method = method or cfg.rejection
+    if method not in METHODS:
+        raise PoseGraphError(f"unknown rejection method {method!r} ({', '.join(METHODS)})")
+    t0 = time.perf_counter()
+    rounds = 1
+    if not lg.loops:
+        values = optimize(lg.fixed, lg.initial, cfg.max_iterations)
+        decisions: list[LoopDecision] = []
+    elif method == "information":
+        values, decisions, rounds = _information(lg, cfg)
+    elif method == "gnc":
+        values, decisions, rounds = _gnc(lg, cfg)
+    elif method == "pcm":
+        values, decisions, rounds = _pcm(lg, cfg)
+    else:
+        values = optimize(lg.graph_with(np.ones(len(lg.loops), dtype=bool)), lg.initial,
+                          cfg.max_iterations)
+        res, c2 = _residuals(lg, values)
+        decisions = [LoopDecision(True, "accepted", res[n], c2[n], weight=1.0)
+                     for n in range(len(lg.loops))]
+    return SolveResult(method, lg.poses(values), values, decisions, rounds,
+                       time.perf_counter() - t0)

@@ -1,0 +1,504 @@
+"""The online pose graph: iSAM2 per keyframe, loops tested as they arrive.
+
+:class:`OnlinePoseGraph` is what the pose-graph node runs. Per keyframe it adds one variable
+and one odometry factor to an iSAM2 instance (bounded cost). Loop candidates go through the
+rank and descriptor gates, then:
+
+* before the graph has any accepted loop, they are held until ``online_min_loops`` have
+  arrived; then a *bootstrap* runs the batch solver (:func:`~lc2_core.posegraph.graph.solve`
+  with ``pose_graph.rejection``) over everything so far and restarts iSAM2 from its result
+  with the accepted loops (a single loop cannot be told true or false, a few can);
+* afterwards each new loop is tested on arrival against the current estimate: the
+  studentised squared residual ``d2`` of its innovation, with the keyframe's marginal
+  covariance from iSAM2, against the same threshold as the batch information test; a loop
+  that passes is added to iSAM2.
+* every ``online_check_every`` keyframes up to ``online_max_checks`` accepted loops
+  (round robin) are re-tested with the loop left out; a loop that fails is removed from
+  iSAM2 (its factor index), so a loop that slipped in is undone once evidence against it
+  accumulates.
+
+Outputs: corrected keyframe poses, the ``map -> odom`` correction, and the 6 x 6 pose
+covariance of the latest keyframe (GTSAM tangent order: rotation, then translation, in the
+body frame).
+
+State is saved to one ``.npz`` of plain arrays plus a JSON string (atomic, loaded with
+``allow_pickle=False``): keyframe stamps, odometry, the current estimate, the anchor and
+every loop with its status, so a restarted node resumes with its accepted loops.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+from lc2_core.config import PoseGraphConfig
+from lc2_core.geometry import se3_inverse
+from lc2_core.io import atomic_open
+from lc2_core.posegraph.candidates import LoopCandidate
+from lc2_core.posegraph.errors import GraphStateError, PoseGraphError, UnknownKeyframeError
+from lc2_core.posegraph.graph import (
+    GeotagLoop,
+    LoopDecision,
+    LoopEdge,
+    build_geotag_graph,
+    gate_candidates,
+    geotag_key,
+    keyframe_key,
+    loop_factor,
+    solve,
+    studentized_d2,
+)
+
+__all__ = ["STATE_FORMAT", "LoopRecord", "OnlinePoseGraph"]
+
+log = logging.getLogger(__name__)
+
+STATE_FORMAT = "lc2-pose-graph"
+_STATE_VERSION = 1
+_PENDING, _ACCEPTED, _REJECTED = 0, 1, 2
+
+
+@dataclass
+class LoopRecord:
+    """A loop candidate the online graph has seen.
+
+    Attributes:
+        candidate: the candidate as received.
+        keyframe: its keyframe index.
+        status: 0 pending, 1 accepted (in the graph), 2 rejected.
+        decision: the last verdict (reason and numbers).
+        factor_index: iSAM2 index of its factor while accepted, else -1.
+    """
+
+    candidate: LoopCandidate
+    keyframe: int
+    status: int
+    decision: LoopDecision
+    factor_index: int = -1
+
+
+class OnlinePoseGraph:
+    """Incremental lc2 pose graph (iSAM2) with online loop rejection.
+
+    Args:
+        cfg: the ``pose_graph`` section.
+        stamp_tolerance_s: a loop belongs to the keyframe within this time of its stamp.
+    """
+
+    def __init__(self, cfg: PoseGraphConfig, stamp_tolerance_s: float = 0.05) -> None:
+        self.cfg = cfg
+        self.stamp_tolerance_s = stamp_tolerance_s
+        self._stamps: list[float] = []
+        self._odom: list[np.ndarray] = []
+        self._loops: list[LoopRecord] = []
+        self._geotags: set[int] = set()
+        self._anchor = np.eye(4)
+        self._bootstrapped = False
+        self._recheck_cursor = 0
+        self._edges: dict[int, LoopEdge] = {}
+        self._estimate: gtsam.Values | None = None
+        self._isam = self._new_isam()
+
+    # ------------------------------------------------------------------ basics
+
+    def _new_isam(self) -> gtsam.ISAM2:
+        params = gtsam.ISAM2Params()
+        params.relinearizeSkip = self.cfg.isam_relinearize_skip
+        params.setRelinearizeThreshold(0.01)
+        params.setFactorization("QR")
+        return gtsam.ISAM2(params)
+
+    def __len__(self) -> int:
+        return len(self._stamps)
+
+    @property
+    def bootstrapped(self) -> bool:
+        """True once the graph holds accepted loops (or was resumed with them)."""
+        return self._bootstrapped
+
+    @property
+    def loops(self) -> list[LoopRecord]:
+        """Every loop seen, in arrival order."""
+        return list(self._loops)
+
+    def _values(self) -> gtsam.Values:
+        if self._estimate is None:
+            self._estimate = self._isam.calculateEstimate()
+        return self._estimate
+
+    def _update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                remove: list[int] | None = None) -> list[int]:
+        result = self._isam.update(factors, values, remove or [])
+        self._estimate = None
+        return list(result.getNewFactorsIndices())
+
+    # ------------------------------------------------------------------ keyframes
+
+    def add_keyframe(self, stamp: float, odom_pose: np.ndarray) -> int:
+        """Add a keyframe (``T_odom_base`` at ``stamp``); returns its index.
+
+        Raises:
+            PoseGraphError: a non-finite pose or a stamp not after the previous keyframe.
+        """
+        pose = np.asarray(odom_pose, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+            raise PoseGraphError("keyframe pose must be a finite 4 x 4 matrix")
+        if self._stamps and stamp <= self._stamps[-1]:
+            raise PoseGraphError(f"keyframe stamp {stamp:.6f} is not after the previous "
+                                 f"{self._stamps[-1]:.6f}")
+        k = len(self._stamps)
+        factors = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        if k == 0:
+            self._anchor = pose.copy()
+            factors.add(self._anchor_factor())
+            values.insert(keyframe_key(0), gtsam.Pose3(pose))
+        else:
+            rel = se3_inverse(self._odom[-1]) @ pose
+            prev = self._isam.calculateEstimatePose3(keyframe_key(k - 1)).matrix()
+            factors.add(gtsam.BetweenFactorPose3(
+                keyframe_key(k - 1), keyframe_key(k), gtsam.Pose3(rel),
+                gtsam.noiseModel.Isotropic.Sigma(6, self.cfg.odom_sigma)))
+            values.insert(keyframe_key(k), gtsam.Pose3(prev @ rel))
+        self._stamps.append(float(stamp))
+        self._odom.append(pose)
+        self._update(factors, values)
+        if k > 0 and k % self.cfg.online_check_every == 0:
+            self._process(recheck=True)
+        return k
+
+    def _anchor_factor(self) -> gtsam.PriorFactorPose3:
+        sig = np.array([self.cfg.anchor_rot_sigma] * 3 + [self.cfg.anchor_sigma_m] * 3)
+        return gtsam.PriorFactorPose3(keyframe_key(0), gtsam.Pose3(self._anchor),
+                                      gtsam.noiseModel.Diagonal.Sigmas(sig))
+
+    # ------------------------------------------------------------------ loops
+
+    def keyframe_of(self, stamp: float) -> int:
+        """Index of the keyframe at ``stamp``.
+
+        Raises:
+            UnknownKeyframeError: no keyframe within the stamp tolerance.
+        """
+        if not self._stamps:
+            raise UnknownKeyframeError(f"loop at t={stamp:.6f}: the graph has no keyframes",
+                                       stamp)
+        stamps = np.asarray(self._stamps)
+        i = int(np.argmin(np.abs(stamps - stamp)))
+        if abs(stamps[i] - stamp) > self.stamp_tolerance_s:
+            raise UnknownKeyframeError(
+                f"no keyframe within {self.stamp_tolerance_s} s of loop stamp {stamp:.6f} "
+                f"(nearest {stamps[i]:.6f})", stamp)
+        return i
+
+    def add_loop(self, candidate: LoopCandidate) -> LoopRecord:
+        """Take one loop candidate; it is gated, held or tested at once (see the module).
+
+        Returns:
+            Its record (status and decision as of now).
+
+        Raises:
+            UnknownKeyframeError: its stamp matches no keyframe (nothing is changed).
+        """
+        k = self.keyframe_of(candidate.query_stamp)
+        reason = gate_candidates([candidate], self.cfg)[0]
+        if reason is not None:
+            rec = LoopRecord(candidate, k, _REJECTED, LoopDecision(False, reason))
+            self._loops.append(rec)
+            return rec
+        rec = LoopRecord(candidate, k, _PENDING, LoopDecision(False, "pending"))
+        self._loops.append(rec)
+        self._process()
+        return rec
+
+    def _edge(self, rec: LoopRecord) -> LoopEdge:
+        """The loop's edge (built once per record and configuration)."""
+        key = id(rec)
+        if key not in self._edges:
+            self._edges[key] = self._make_edge(rec)
+        return self._edges[key]
+
+    def _make_edge(self, rec: LoopRecord) -> LoopEdge:
+        c = rec.candidate
+        lg = build_geotag_graph(np.eye(4)[None], [GeotagLoop(0, c.db_index, c.xyz, c.yaw)],
+                                self.cfg, initial_map_odom=np.eye(4))
+        e = lg.loops[0]
+        return dataclasses.replace(e, key_a=keyframe_key(rec.keyframe), index_a=rec.keyframe)
+
+    def _geotag_prior(self, rec: LoopRecord, edge: LoopEdge
+                      ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        factors = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        c = rec.candidate
+        if c.db_index in self._geotags:
+            return factors, values
+        self._geotags.add(c.db_index)
+        g = geotag_key(c.db_index)
+        if edge.kind == "point":
+            factors.add(gtsam.PriorFactorPoint3(
+                g, c.xyz, gtsam.noiseModel.Isotropic.Sigma(3, self.cfg.geotag_sigma)))
+            values.insert(g, c.xyz)
+        else:
+            prior = gtsam.Pose3(gtsam.Rot3.Yaw(c.yaw), c.xyz)
+            sig = np.array([self.cfg.loop_rot_sigma] * 3 + [self.cfg.geotag_sigma] * 3)
+            factors.add(gtsam.PriorFactorPose3(g, prior, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            values.insert(g, prior)
+        return factors, values
+
+    def _d2(self, rec: LoopRecord, edge: LoopEdge, in_graph: bool) -> float:
+        """Studentised squared residual of a loop against the current estimate.
+
+        The geotag variable's covariance (a strong prior) is neglected next to the
+        keyframe's, so only the keyframe's iSAM2 marginal is needed (bounded cost).
+        """
+        isam = self._isam
+        trial = gtsam.Values()
+        trial.insert(edge.key_a, isam.calculateEstimatePose3(edge.key_a))
+        if isam.valueExists(edge.key_b):
+            if edge.kind == "point":
+                trial.insert(edge.key_b, isam.calculateEstimatePoint3(edge.key_b))
+            else:
+                trial.insert(edge.key_b, isam.calculateEstimatePose3(edge.key_b))
+        elif edge.kind == "point":
+            trial.insert(edge.key_b, rec.candidate.xyz)
+        else:
+            trial.insert(edge.key_b, gtsam.Pose3(gtsam.Rot3.Yaw(rec.candidate.yaw),
+                                                 rec.candidate.xyz))
+        jf = loop_factor(edge).linearize(trial)
+        a, b = jf.jacobian()
+        ax = a[:, :6]
+        m = ax @ self._isam.marginalCovariance(edge.key_a) @ ax.T
+        return studentized_d2(m, -b, 1.0 if in_graph else 0.0)
+
+    def _decide(self, edge: LoopEdge, d2: float) -> LoopDecision:
+        nominal = float(np.linalg.norm(edge.nominal_information))
+        w = 1.0 / (1.0 + d2 / edge.threshold_d2)
+        tau = self.cfg.information_threshold or 0.5 * nominal
+        ok = d2 <= edge.threshold_d2
+        return LoopDecision(ok, "accepted" if ok else "low_information", d2=d2,
+                            info_norm=w * nominal, tau=tau, weight=w)
+
+    def _process(self, recheck: bool = False) -> None:
+        """Handle pending loops, then (``recheck``) the scheduled re-check."""
+        pending = [r for r in self._loops if r.status == _PENDING]
+        if not self._bootstrapped:
+            if len(pending) >= self.cfg.online_min_loops:
+                self._bootstrap()
+            return
+        for rec in pending:
+            edge = self._edge(rec)
+            rec.decision = self._decide(edge, self._d2(rec, edge, in_graph=False))
+            if rec.decision.accepted:
+                factors, values = self._geotag_prior(rec, edge)
+                factors.add(loop_factor(edge))
+                rec.factor_index = self._update(factors, values)[-1]
+                rec.status = _ACCEPTED
+            else:
+                rec.status = _REJECTED
+        if recheck:
+            self._recheck()
+
+    def _recheck(self) -> None:
+        """Re-test up to ``online_max_checks`` loops (round robin over the accepted ones and
+        those the information test rejected): remove failing ones, re-admit passing ones."""
+        testable = [r for r in self._loops if r.status == _ACCEPTED or (
+            r.status == _REJECTED and r.decision.reason == "low_information")]
+        if not testable or self.cfg.online_max_checks == 0:
+            return
+        n = min(self.cfg.online_max_checks, len(testable))
+        start = self._recheck_cursor % len(testable)
+        batch = [testable[(start + i) % len(testable)] for i in range(n)]
+        self._recheck_cursor = start + n
+        remove = []
+        readmit = gtsam.NonlinearFactorGraph()
+        readmit_values = gtsam.Values()
+        readmitted: list[tuple[LoopRecord, int]] = []
+        for rec in batch:
+            edge = self._edge(rec)
+            in_graph = rec.status == _ACCEPTED
+            decision = self._decide(edge, self._d2(rec, edge, in_graph=in_graph))
+            rec.decision = decision
+            if in_graph and not decision.accepted:
+                remove.append(rec.factor_index)
+                rec.status, rec.factor_index = _REJECTED, -1
+            elif not in_graph and decision.accepted:
+                f, v = self._geotag_prior(rec, edge)
+                readmit.push_back(f)
+                readmit_values.insert(v)
+                readmitted.append((rec, readmit.size()))
+                readmit.add(loop_factor(edge))
+        if remove or readmitted:
+            log.info("online re-check: %d loop(s) removed, %d re-admitted", len(remove),
+                     len(readmitted))
+            indices = self._update(readmit, readmit_values, remove)
+            for rec, slot in readmitted:
+                rec.status, rec.factor_index = _ACCEPTED, indices[slot]
+
+    def _bootstrap(self) -> None:
+        """Batch-solve everything so far and restart iSAM2 from the result."""
+        usable = [r for r in self._loops if r.status in (_PENDING, _ACCEPTED)]
+        loops = [GeotagLoop(r.keyframe, r.candidate.db_index, r.candidate.xyz, r.candidate.yaw)
+                 for r in usable]
+        lg = build_geotag_graph(np.stack(self._odom), loops, self.cfg)
+        result = solve(lg, self.cfg)
+        for rec, dec in zip(usable, result.decisions, strict=True):
+            rec.decision = dec
+            rec.status = _ACCEPTED if dec.accepted else _REJECTED
+        self._anchor = lg.initial.atPose3(keyframe_key(0)).matrix()
+        self._restart(result.poses)
+        log.info("bootstrap: %d of %d loops accepted", int(result.accepted.sum()), len(usable))
+
+    def _restart(self, estimate: np.ndarray) -> None:
+        """A fresh iSAM2 with the anchor, the odometry and the accepted loops."""
+        self._isam = self._new_isam()
+        self._geotags = set()
+        factors = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        factors.add(self._anchor_factor())
+        noise = gtsam.noiseModel.Isotropic.Sigma(6, self.cfg.odom_sigma)
+        for i, pose in enumerate(estimate):
+            values.insert(keyframe_key(i), gtsam.Pose3(pose))
+            if i:
+                rel = se3_inverse(self._odom[i - 1]) @ self._odom[i]
+                factors.add(gtsam.BetweenFactorPose3(keyframe_key(i - 1), keyframe_key(i),
+                                                     gtsam.Pose3(rel), noise))
+        slots: list[tuple[LoopRecord, int]] = []
+        for rec in self._loops:
+            if rec.status != _ACCEPTED:
+                rec.factor_index = -1
+                continue
+            edge = self._edge(rec)
+            f, v = self._geotag_prior(rec, edge)
+            factors.push_back(f)
+            values.insert(v)
+            slots.append((rec, factors.size()))
+            factors.add(loop_factor(edge))
+        indices = self._update(factors, values)
+        for rec, slot in slots:
+            rec.factor_index = indices[slot]
+        self._bootstrapped = bool(slots)
+
+    # ------------------------------------------------------------------ outputs
+
+    def poses(self) -> np.ndarray:
+        """(N, 4, 4) corrected keyframe poses ``T_map_base``."""
+        values = self._values()
+        return np.stack([values.atPose3(keyframe_key(i)).matrix()
+                         for i in range(len(self._stamps))]).reshape(-1, 4, 4)
+
+    @property
+    def stamps(self) -> np.ndarray:
+        """(N,) keyframe stamps."""
+        return np.asarray(self._stamps, dtype=np.float64)
+
+    def latest_pose(self) -> np.ndarray:
+        """``T_map_base`` of the latest keyframe.
+
+        Raises:
+            PoseGraphError: no keyframe yet.
+        """
+        if not self._stamps:
+            raise PoseGraphError("the graph has no keyframes")
+        return self._isam.calculateEstimatePose3(keyframe_key(len(self._stamps) - 1)).matrix()
+
+    def latest_covariance(self) -> np.ndarray:
+        """6 x 6 marginal covariance of the latest keyframe (rotation, translation)."""
+        if not self._stamps:
+            raise PoseGraphError("the graph has no keyframes")
+        return np.asarray(self._isam.marginalCovariance(keyframe_key(len(self._stamps) - 1)))
+
+    def map_to_odom(self) -> np.ndarray:
+        """``T_map_odom`` = corrected latest pose times the inverse of its odometry pose."""
+        return self.latest_pose() @ se3_inverse(self._odom[-1])
+
+    def run_check(self) -> None:
+        """Process pending loops, then re-test every loop once (outside the schedule)."""
+        self._process()
+        if self._bootstrapped and self.cfg.online_max_checks:
+            for _ in range(math.ceil(len(self._loops) / self.cfg.online_max_checks)):
+                self._recheck()
+
+    # ------------------------------------------------------------------ state
+
+    def save(self, path: str | Path) -> None:
+        """Write the state to one ``.npz`` (atomic; plain arrays and a JSON string)."""
+        cands = [r.candidate for r in self._loops]
+        meta = {"format": STATE_FORMAT, "version": _STATE_VERSION,
+                "config": dataclasses.asdict(self.cfg),
+                "stamp_tolerance_s": self.stamp_tolerance_s,
+                "decisions": [r.decision.to_dict() for r in self._loops]}
+        arrays = {
+            "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
+            "stamps": self.stamps,
+            "odom": np.stack(self._odom).reshape(-1, 4, 4) if self._odom else
+            np.zeros((0, 4, 4)),
+            "estimate": self.poses() if self._stamps else np.zeros((0, 4, 4)),
+            "anchor": self._anchor,
+            "loop_stamp": np.array([c.query_stamp for c in cands], dtype=np.float64),
+            "loop_keyframe": np.array([r.keyframe for r in self._loops], dtype=np.int64),
+            "loop_db": np.array([c.db_index for c in cands], dtype=np.int64),
+            "loop_xyz": np.array([c.xyz for c in cands], dtype=np.float64).reshape(-1, 3),
+            "loop_yaw": np.array([c.yaw for c in cands], dtype=np.float64),
+            "loop_distance": np.array([c.distance for c in cands], dtype=np.float64),
+            "loop_rank": np.array([c.rank for c in cands], dtype=np.int64),
+            "loop_status": np.array([r.status for r in self._loops], dtype=np.int64),
+        }
+        with atomic_open(path, "wb") as fh:
+            np.savez(fh, **arrays)
+
+    @classmethod
+    def load(cls, path: str | Path, cfg: PoseGraphConfig | None = None) -> OnlinePoseGraph:
+        """Resume from :meth:`save`: the same keyframes, estimate and accepted loops.
+
+        Args:
+            cfg: configuration to continue with; default the one saved.
+
+        Raises:
+            GraphStateError: unreadable, corrupt or foreign file.
+        """
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+            meta = json.loads(bytes(data["meta"]).decode())
+        except (OSError, ValueError, KeyError) as exc:
+            raise GraphStateError(f"cannot read graph state {path}: {exc}") from exc
+        if meta.get("format") != STATE_FORMAT or meta.get("version") != _STATE_VERSION:
+            raise GraphStateError(f"{path}: not an {STATE_FORMAT} v{_STATE_VERSION} file")
+        if cfg is None:
+            try:
+                cfg = PoseGraphConfig(**meta["config"])
+            except TypeError as exc:
+                raise GraphStateError(f"{path}: saved config does not match: {exc}") from exc
+        self = cls(cfg, float(meta["stamp_tolerance_s"]))
+        try:
+            n = len(data["stamps"])
+            self._stamps = [float(s) for s in data["stamps"]]
+            self._odom = list(np.asarray(data["odom"], dtype=np.float64))
+            estimate = np.asarray(data["estimate"], dtype=np.float64)
+            decisions = meta["decisions"]
+            for i in range(len(data["loop_stamp"])):
+                c = LoopCandidate(float(data["loop_stamp"][i]), int(data["loop_keyframe"][i]),
+                                  int(data["loop_db"][i]), *map(float, data["loop_xyz"][i]),
+                                  yaw=float(data["loop_yaw"][i]),
+                                  distance=float(data["loop_distance"][i]),
+                                  rank=int(data["loop_rank"][i]))
+                d = {k: (math.nan if v is None else v) for k, v in decisions[i].items()}
+                self._loops.append(LoopRecord(c, int(data["loop_keyframe"][i]),
+                                              int(data["loop_status"][i]), LoopDecision(**d)))
+            if len(self._odom) != n or estimate.shape != (n, 4, 4):
+                raise GraphStateError(f"{path}: arrays disagree in length")
+        except (KeyError, IndexError, TypeError, PoseGraphError) as exc:
+            if isinstance(exc, GraphStateError):
+                raise
+            raise GraphStateError(f"{path}: corrupt graph state: {exc}") from exc
+        if n:
+            self._anchor = np.asarray(data["anchor"], dtype=np.float64)
+            self._restart(estimate)
+        return self

@@ -1,0 +1,262 @@
+"""Reports of a run folder (``lc2 offline`` or the demo's live run): loops, precision, ATE.
+
+:func:`evaluate_run` reads the folder :func:`lc2_core.offline.write_run` wrote and scores it
+against the ground truth (``gt.tum``) when there is one:
+
+* loops: candidates, accepted and rejected (by reason); a loop is *true* when the ground
+  truth of its keyframe lies within ``demo.loop_true_m`` of the matched geotag; precision =
+  true accepted / accepted, and the same for the best (rank-0) candidates before rejection.
+* ATE (RMSE of position error) of the odometry, of the online correction (``corrected.tum``,
+  what ``lc2/odom_corrected`` published) and of the final corrected keyframes, all in the
+  ``map`` frame without any alignment (relocalisation is about the map frame), and after a
+  best rigid alignment (the shape error alone).
+
+Nothing is made up: a number that cannot be computed (no ground truth, no loops) is
+``None`` in the JSON and ``n/a`` in the text. :func:`plot_run` draws the trajectories with
+accepted and rejected loops like Fig. 6 of the (LC)^2 paper.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lc2_core.config import Config
+from lc2_core.errors import OfflineError
+from lc2_core.io import atomic_write_json
+from lc2_core.trajectory import Trajectory, read_tum
+
+__all__ = ["align_rigid", "associate", "ate", "evaluate_run", "format_report", "plot_run",
+           "read_loops"]
+
+
+def associate(est: Trajectory, ref: Trajectory, max_dt_s: float = 0.02
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs ``(i_est, i_ref)`` of nearest stamps within ``max_dt_s``."""
+    if not len(est) or not len(ref):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    order = np.argsort(ref.stamps, kind="stable")
+    rs = ref.stamps[order]
+    j = np.clip(np.searchsorted(rs, est.stamps), 1, len(rs) - 1) if len(rs) > 1 else \
+        np.zeros(len(est), np.int64)
+    if len(rs) > 1:
+        left = np.abs(est.stamps - rs[j - 1]) <= np.abs(est.stamps - rs[j])
+        j = np.where(left, j - 1, j)
+    ok = np.abs(est.stamps - rs[j]) <= max_dt_s
+    return np.nonzero(ok)[0], order[j[ok]]
+
+
+def align_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Least-squares rotation + translation (Horn / Umeyama without scale) of ``src``
+    points onto ``dst``; (4, 4)."""
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    u, _, vt = np.linalg.svd((dst - mu_d).T @ (src - mu_s))
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    rot = u @ d @ vt
+    out = np.eye(4)
+    out[:3, :3] = rot
+    out[:3, 3] = mu_d - rot @ mu_s
+    return out
+
+
+def ate(est: Trajectory, ref: Trajectory, align: bool = False,
+        max_dt_s: float = 0.02) -> dict[str, Any] | None:
+    """Absolute trajectory error of ``est`` against ``ref`` on matched stamps.
+
+    Returns:
+        ``{"rmse", "mean", "median", "max", "n"}`` in metres, or ``None`` when fewer than
+        three stamps match.
+    """
+    i, j = associate(est, ref, max_dt_s)
+    if len(i) < 3:
+        return None
+    p, q = est.positions[i], ref.positions[j]
+    if align:
+        t = align_rigid(p, q)
+        p = p @ t[:3, :3].T + t[:3, 3]
+    err = np.linalg.norm(p - q, axis=1)
+    return {"rmse": float(np.sqrt(np.mean(err ** 2))), "mean": float(err.mean()),
+            "median": float(np.median(err)), "max": float(err.max()), "n": len(err)}
+
+
+def read_loops(path: str | Path) -> list[dict[str, Any]]:
+    """Rows of a ``loops.csv`` (numbers as floats / ints, empty cells as NaN)."""
+    rows = []
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            rows.append({
+                "query_stamp": float(r["query_stamp"]), "keyframe": int(r["keyframe"]),
+                "db_index": int(r["db_index"]), "rank": int(r["rank"]),
+                "x": float(r["x"]), "y": float(r["y"]), "z": float(r["z"]),
+                "status": r["status"], "reason": r["reason"],
+                "distance": float(r["distance"]) if r["distance"] else math.nan})
+    return rows
+
+
+def _read(folder: Path, name: str) -> Trajectory | None:
+    path = folder / name
+    return read_tum(path) if path.is_file() else None
+
+
+def _ratio(num: int, den: int) -> float | None:
+    return num / den if den else None
+
+
+def evaluate_run(folder: str | Path, cfg: Config, write: bool = True) -> dict[str, Any]:
+    """Score a run folder (see the module); with ``write`` also as ``report.json`` there.
+
+    Raises:
+        OfflineError: the folder lacks ``summary.json`` / ``loops.csv`` / trajectories.
+    """
+    folder = Path(folder)
+    try:
+        summary = json.loads((folder / "summary.json").read_text())
+        loops = read_loops(folder / "loops.csv")
+        kf = read_tum(folder / "keyframes.tum")
+        kf_corr = read_tum(folder / "keyframes_corrected.tum")
+        odom = read_tum(folder / "odom.tum")
+        corrected = read_tum(folder / "corrected.tum")
+    except (OSError, ValueError, KeyError) as exc:
+        raise OfflineError(f"{folder} is not a complete run folder: {exc}") from exc
+    gt = _read(folder, "gt.tum")
+    counts = summary.get("counts", {})
+    rep: dict[str, Any] = {
+        "folder": str(folder), "source": summary.get("source", {}),
+        "keyframes": len(kf), "queries": counts.get("queries"),
+        "candidates": counts.get("candidates"), "loops": len(loops),
+        "accepted": sum(r["status"] == "accepted" for r in loops),
+        "rejected": sum(r["status"] == "rejected" for r in loops),
+        "pending": sum(r["status"] == "pending" for r in loops),
+        "rejected_by_reason": {}, "latency_ms": summary.get("latency_ms", {}),
+        "drops": summary.get("drops", {}),
+        "inputs": {k: v for k, v in counts.items() if k.startswith(("sent_", "received_"))},
+        "loop_true_m": cfg.demo.loop_true_m, "ground_truth": gt is not None,
+    }
+    for r in loops:
+        if r["status"] == "rejected":
+            rep["rejected_by_reason"][r["reason"]] = rep["rejected_by_reason"].get(
+                r["reason"], 0) + 1
+    rep.update({k: None for k in ("true_accepted", "false_accepted", "true_rejected",
+                                  "precision", "candidate_precision", "ate")})
+    if gt is not None:
+        i, j = associate(kf, gt)
+        gt_of_kf = dict(zip(i.tolist(), j.tolist(), strict=True))
+        truth = []
+        for r in loops:
+            g = gt_of_kf.get(r["keyframe"])
+            truth.append(None if g is None else bool(
+                np.hypot(gt.positions[g, 0] - r["x"], gt.positions[g, 1] - r["y"])
+                <= cfg.demo.loop_true_m))
+            r["true"] = truth[-1]
+        acc = [r for r in loops if r["status"] == "accepted" and r["true"] is not None]
+        best = [r for r in loops if r["rank"] == 0 and r["true"] is not None]
+        rep["true_accepted"] = sum(r["true"] for r in acc)
+        rep["false_accepted"] = len(acc) - rep["true_accepted"]
+        rep["true_rejected"] = sum(bool(r["true"]) for r in loops if r["status"] == "rejected"
+                                   and r["reason"] != "rank" and r["true"] is not None)
+        rep["precision"] = _ratio(rep["true_accepted"], len(acc))
+        rep["candidate_precision"] = _ratio(sum(r["true"] for r in best), len(best))
+        rep["ate"] = {name: {"map": ate(traj, gt), "aligned": ate(traj, gt, align=True)}
+                      for name, traj in (("odometry", odom), ("corrected", corrected),
+                                         ("keyframes_corrected", kf_corr))}
+        rep["loop_truth"] = [r["true"] for r in loops]
+    if write:
+        atomic_write_json(folder / "report.json", rep)
+    return rep
+
+
+def _num(v: float | None, fmt: str = ".2f") -> str:
+    return "n/a" if v is None else format(v, fmt)
+
+
+def format_report(rep: dict[str, Any]) -> str:
+    """The report as text: loops, precision, ATE and per-stage latency."""
+    lines = [f"keyframes {rep['keyframes']}, queries {rep['queries']}, "
+             f"candidates {rep['candidates']}",
+             f"loops: {rep['accepted']} accepted, {rep['rejected']} rejected"
+             + (f", {rep['pending']} pending" if rep["pending"] else "")
+             + (" (rejected by reason: " + ", ".join(
+                 f"{k} {v}" for k, v in sorted(rep["rejected_by_reason"].items())) + ")"
+                if rep["rejected_by_reason"] else "")]
+    if rep.get("inputs"):
+        lines.append("inputs: " + ", ".join(f"{k} {v}" for k, v in rep["inputs"].items()))
+    lines.append("dropped inputs: " + (", ".join(f"{k} {v}" for k, v in sorted(
+        rep["drops"].items())) if rep.get("drops") else "none"))
+    if rep["ground_truth"]:
+        lines.append(f"precision of accepted loops (true = within {rep['loop_true_m']:g} m): "
+                     f"{_num(rep['precision'], '.3f')} ({rep['true_accepted']} true, "
+                     f"{rep['false_accepted']} false); rank-0 candidates before rejection: "
+                     f"{_num(rep['candidate_precision'], '.3f')}; true loops rejected by the test: "
+                     f"{rep['true_rejected']}")
+        lines.append(f"{'ATE RMSE [m]':<32}{'map frame':>10}{'aligned':>10}")
+        for name, v in rep["ate"].items():
+            m, a = v["map"], v["aligned"]
+            lines.append(f"  {name:<30}{_num(m and m['rmse']):>10}{_num(a and a['rmse']):>10}")
+    else:
+        lines.append("no ground truth in the input: no precision or ATE")
+    lat = rep.get("latency_ms") or {}
+    if lat:
+        lines.append(f"{'latency [ms]':<32}{'p50':>8}{'p95':>10}{'max':>10}{'n':>8}")
+        for name, v in lat.items():
+            if v.get("n"):
+                lines.append(f"  {name:<30}{_num(v.get('p50')):>8}{_num(v.get('p95')):>10}"
+                             f"{_num(v.get('max')):>10}{v['n']:>8}")
+    return "\n".join(lines)
+
+
+def plot_run(folder: str | Path, rep: dict[str, Any], title: str = "") -> list[Path]:
+    """``trajectories.png`` in ``folder``: ground truth, odometry, corrected keyframes and
+    the loops (accepted green, rejected red, from the corrected keyframe to the geotag),
+    like the paper's Fig. 6. Returns the PNGs written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    folder = Path(folder)
+    loops = read_loops(folder / "loops.csv")
+    kf_corr = read_tum(folder / "keyframes_corrected.tum")
+    odom = read_tum(folder / "odom.tum")
+    gt = _read(folder, "gt.tum")
+    fig, ax = plt.subplots(figsize=(8, 8))
+    if gt is not None:
+        ax.plot(gt.positions[:, 0], gt.positions[:, 1], color="k", lw=1.2,
+                label="ground truth")
+    ax.plot(odom.positions[:, 0], odom.positions[:, 1], color="tab:orange", lw=1.0,
+            label="odometry")
+    ax.plot(kf_corr.positions[:, 0], kf_corr.positions[:, 1], color="tab:blue", lw=1.2,
+            label="lc2 corrected")
+    for status, color in (("rejected", "tab:red"), ("accepted", "tab:green")):
+        segs = [(kf_corr.positions[r["keyframe"], :2], (r["x"], r["y"])) for r in loops
+                if r["status"] == status and r["reason"] != "rank"
+                and r["keyframe"] < len(kf_corr)]
+        if segs:
+            ax.add_collection(LineCollection(segs, colors=color, lw=0.8, alpha=0.8,
+                                             label=f"{status} loops ({len(segs)})"))
+            xy = np.array([s[1] for s in segs])
+            ax.scatter(xy[:, 0], xy[:, 1], s=6, color=color)
+    ate_txt = ""
+    if rep.get("ate"):
+        a = rep["ate"]
+        ate_txt = (f"ATE odometry {_num(a['odometry']['map'] and a['odometry']['map']['rmse'])}"
+                   f" m, corrected {_num(a['corrected']['map'] and a['corrected']['map']['rmse'])}"
+                   " m")
+    ax.set_title("\n".join(t for t in (title, f"{rep['accepted']} accepted, {rep['rejected']} "
+                                       f"rejected loops; precision "
+                                       f"{_num(rep.get('precision'), '.2f')}", ate_txt) if t))
+    ax.set_xlabel("x [m] (map)")
+    ax.set_ylabel("y [m] (map)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    out = folder / "trajectories.png"
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return [out]

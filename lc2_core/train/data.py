@@ -1,0 +1,148 @@
+"""Places of a dataset as training / evaluation views, and their network inputs.
+
+A *place* is one camera image of a session together with the LiDAR scan taken at the same
+instant (``image_scan_index``). It offers two views: the camera's disparity image and the
+range panorama, cropped to the camera FoV at the camera's yaw (the simultaneous pair) or at
+any of the paper's eight crop yaws. Each view has a ground-truth position and heading in
+the map, which :func:`lc2_core.train.psi.psi_matrix` turns into the degree of similarity.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from lc2_core.dataset import CameraModel, Dataset
+from lc2_core.geometry import yaw_of
+from lc2_core.model.encoder import LC2Model
+from lc2_core.model.errors import TrainError
+from lc2_core.sensors import LidarModel
+
+__all__ = ["Places", "camera_yaw_deg", "disparity_rows", "load_places", "range_inputs"]
+
+
+def camera_yaw_deg(camera: CameraModel) -> float:
+    """Yaw of the camera's viewing direction (optical z) in the LiDAR frame, degrees CCW."""
+    fwd = np.asarray(camera.T_lidar_camera, dtype=np.float64)[:3, 2]
+    return float(np.degrees(np.arctan2(fwd[1], fwd[0])))
+
+
+def disparity_rows(camera: CameraModel, lidar: LidarModel) -> tuple[float, float]:
+    """(top, bottom) fractions of the camera image inside the LiDAR's vertical FoV.
+
+    For a camera looking along the horizon: row ``v = cy - fy tan(elevation)``; outside the
+    LiDAR's elevations the range image has nothing to match, so those rows are cut.
+    """
+    k = np.asarray(camera.K, dtype=np.float64)
+    fy, cy = k[1, 1], k[1, 2]
+    pitch = np.arcsin(np.clip(np.asarray(camera.T_lidar_camera)[2, 2], -1, 1))
+    top = cy - fy * np.tan(np.radians(lidar.fov_up_deg) - pitch)
+    bottom = cy - fy * np.tan(np.radians(lidar.fov_down_deg) - pitch)
+    t = float(np.clip(top / camera.height, 0.0, 1.0))
+    b = float(np.clip(bottom / camera.height, 0.0, 1.0))
+    return (t, b) if b > t else (0.0, 1.0)
+
+
+@dataclass
+class Places:
+    """Places of one or more sessions.
+
+    Attributes:
+        session: (P,) session name of each place.
+        image: (P,) image index in its session; scan: (P,) scan index.
+        cam_xy, cam_yaw: camera ground-truth position (P, 2) and viewing heading (P,), rad.
+        lidar_xy, lidar_yaw: LiDAR ground-truth position (P, 2) and heading (P,), rad.
+        disparity: (P, h, w) float16 network inputs of the camera views.
+        ranges: (P, C, h, w) float16 network inputs of the range crops at ``crop_yaw_deg``
+            (relative to the camera yaw; crop 0 is the simultaneous one).
+        crop_yaw_deg: (C,) crop yaw offsets.
+        camera_yaw_deg: the camera's yaw in the LiDAR frame; hfov_deg: its FoV.
+    """
+
+    session: np.ndarray
+    image: np.ndarray
+    scan: np.ndarray
+    cam_xy: np.ndarray
+    cam_yaw: np.ndarray
+    lidar_xy: np.ndarray
+    lidar_yaw: np.ndarray
+    disparity: np.ndarray
+    ranges: np.ndarray
+    crop_yaw_deg: np.ndarray
+    camera_yaw_deg: float
+    hfov_deg: float
+
+    def __len__(self) -> int:
+        return int(self.image.shape[0])
+
+    def range_view_yaw(self, place: np.ndarray, crop: np.ndarray) -> np.ndarray:
+        """Map heading (rad) of range crop ``crop`` of each ``place``."""
+        return self.lidar_yaw[place] + np.radians(self.camera_yaw_deg
+                                                  + self.crop_yaw_deg[crop])
+
+
+def range_inputs(model: LC2Model, range_image: np.ndarray, hfov_deg: float,
+                 yaws_deg: np.ndarray) -> np.ndarray:
+    """Network inputs (C, h, w) of one range panorama cropped at several yaws."""
+    return np.stack([model.prepare_range(range_image, hfov_deg, float(y)) for y in yaws_deg])
+
+
+def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int = 1,
+                max_x_m: float = 0.0, min_x_m: float | None = None, max_places: int = 0,
+                progress: bool = True) -> Places:
+    """Read every place of ``sessions`` and prepare its network inputs.
+
+    Args:
+        ds: the dataset.
+        sessions: session names.
+        model: gives the preprocessing (input size, depth domain, disparity rows).
+        crops: range crops per place: yaws ``0, 360/crops, ...`` from the camera's yaw.
+        max_x_m: keep places whose camera x is below this (0 = all); ``min_x_m`` keeps
+            those at or above it (the complementary hold-out).
+        max_places: at most this many places per session, evenly spaced (0 = all).
+        progress: show a progress bar.
+
+    Raises:
+        TrainError: no places left.
+    """
+    cam_yaw0 = camera_yaw_deg(ds.camera)
+    hfov = ds.camera.hfov_deg
+    offsets = np.arange(crops) * 360.0 / crops
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in (
+        "session", "image", "scan", "cam_xy", "cam_yaw", "lidar_xy", "lidar_yaw",
+        "disparity", "ranges")}
+    for name in sessions:
+        s = ds.session(name)
+        cam = s.camera_gt.poses
+        lid = s.gt.poses[s.image_scan_index]
+        keep = np.ones(len(cam), dtype=bool)
+        if max_x_m:
+            keep &= cam[:, 0, 3] < max_x_m
+        if min_x_m is not None:
+            keep &= cam[:, 0, 3] >= min_x_m
+        idx = np.flatnonzero(keep)
+        if max_places and idx.size > max_places:
+            idx = idx[np.linspace(0, idx.size - 1, max_places).round().astype(int)]
+        disp, rng = [], []
+        for i in tqdm(idx, desc=f"prepare {name}", disable=not progress, leave=False):
+            disp.append(model.prepare_disparity(np.asarray(s.disparity[i])))
+            pano = np.asarray(s.range_images[s.image_scan_index[i]], dtype=np.float32)
+            rng.append(range_inputs(model, pano, hfov, cam_yaw0 + offsets))
+        h, w = model.input_shape
+        cols["session"].append(np.full(idx.size, name, dtype=object).astype(str))
+        cols["image"].append(idx)
+        cols["scan"].append(s.image_scan_index[idx])
+        # camera heading: the optical z axis in the map
+        fwd = cam[idx, :3, 2]
+        cols["cam_xy"].append(cam[idx, :2, 3])
+        cols["cam_yaw"].append(np.arctan2(fwd[:, 1], fwd[:, 0]))
+        cols["lidar_xy"].append(lid[idx, :2, 3])
+        cols["lidar_yaw"].append(yaw_of(lid[idx]))
+        cols["disparity"].append(np.asarray(disp, dtype=np.float16).reshape(-1, h, w))
+        cols["ranges"].append(np.asarray(rng, dtype=np.float16).reshape(-1, crops, h, w))
+    out = {k: np.concatenate(v) for k, v in cols.items()}
+    if out["image"].size == 0:
+        raise TrainError(f"no places in sessions {sessions} (max_x_m={max_x_m})")
+    return Places(crop_yaw_deg=offsets, camera_yaw_deg=cam_yaw0, hfov_deg=hfov, **out)

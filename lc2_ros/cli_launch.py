@@ -1,0 +1,35 @@
+"""``lc2 launch``: bring up the four lc2 nodes (one process, or one process each)."""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
+    """Register ``lc2 launch [--processes] [--params-file F] [--remap a:=b] ...``."""
+    p = sub.add_parser(name, help="run range_image, encoder, retrieval and pose_graph nodes",
+                       description="Start the lc2 node suite. Ctrl-C or SIGTERM stops it.")
+    p.add_argument("--processes", action="store_true",
+                   help="one process per node (default: all in one process, multi-threaded)")
+    p.add_argument("--params-file", metavar="F",
+                   help="ROS parameters file (default: the shipped config/lc2.yaml)")
+    p.add_argument("--remap", action="append", default=[], metavar="FROM:=TO",
+                   help="topic remap applied to every node (repeatable), e.g. "
+                        "points:=/os_cloud_node/points")
+    p.add_argument("--ros-arg", action="append", default=[], metavar="ARG", dest="ros_args",
+                   help="extra --ros-args argument (repeatable), e.g. --ros-arg=-p "
+                        "--ros-arg=use_sim_time:=true")
+    p.add_argument("--threads", type=int, default=4,
+                   help="executor threads in one-process mode (default 4)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run until Ctrl-C / SIGTERM; exit status 1 when a node cannot start."""
+    from lc2_ros.launcher import run_in_process, run_processes
+
+    if args.processes:
+        return run_processes(args.params_file, args.remap, args.ros_args)
+    return run_in_process(args.params_file, args.remap, args.ros_args, threads=args.threads)

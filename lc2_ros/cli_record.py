@@ -1,0 +1,70 @@
+"""``lc2 record``: record ROS topics into a rosbag2 mcap (see :mod:`lc2_ros.record`)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
+    """Register ``lc2 record``."""
+    p = sub.add_parser(name, help="record ROS topics into a rosbag2 (mcap)",
+                       description="Record until Ctrl-C or SIGTERM; the bag is then closed "
+                                   "cleanly with everything received.")
+    p.add_argument("--topics", nargs="+", required=True, metavar="TOPIC",
+                   help="topics to record (subscribed as soon as they appear)")
+    p.add_argument("--out", type=Path, required=True, help="bag directory to create")
+    p.add_argument("--qos-depth", type=int, help="subscription history depth; 0 = keep all")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="stop after S seconds (default: until Ctrl-C / SIGTERM)")
+    p.add_argument("--use-sim-time", action="store_true",
+                   help="log times from /clock instead of the system clock")
+    p.add_argument("--config", help="YAML config (bags section)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Record; SIGINT / SIGTERM (or --duration) end it and the bag is closed cleanly."""
+    import signal
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
+
+    from lc2_core.config import load_config
+    from lc2_ros.record import RecordOptions, record
+
+    bags = load_config(args.config).bags
+    overrides = {} if args.qos_depth is None else {"qos_depth": args.qos_depth}
+    options = RecordOptions.from_config(bags, args.topics, **overrides)
+    stop = []
+    previous = {s: signal.signal(s, lambda *_: stop.append(True))
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    deadline = None if args.duration is None else time.monotonic() + args.duration
+    context = Context()
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node(
+        "lc2_record", context=context,
+        parameter_overrides=[Parameter("use_sim_time", value=bool(args.use_sim_time))])
+    try:
+        result = record(node, args.out, options, lambda: bool(stop) or (
+            deadline is not None and time.monotonic() >= deadline),
+            on_ready=lambda _: print(f"lc2 record: recording to {args.out}", flush=True))
+    finally:
+        node.destroy_node()
+        context.try_shutdown()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    print(f"lc2 record: wrote {result.total} messages on {len(result.counts)} topic(s) "
+          f"to {result.path}")
+    for topic, count in result.counts.items():
+        print(f"  {topic}: {count} ({result.types[topic]})")
+    for topic in result.missing:
+        print(f"  {topic}: never published")
+    for topic, msgtype in result.skipped.items():
+        print(f"  {topic}: skipped ({msgtype})")
+    return 0

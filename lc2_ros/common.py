@@ -1,0 +1,195 @@
+"""What every lc2 node shares: parameters, diagnostics, QoS profiles and the ``main()`` runner.
+
+:class:`Lc2Node` declares the whole config tree as parameters (:mod:`lc2_ros.params`),
+validates it once at start (a bad value is a :class:`~lc2_core.errors.ConfigError` naming
+the key) and owns the node's :class:`~lc2_ros.diagnostics.NodeDiagnostics`. Runtime changes
+(``ros2 param set``) are validated the same way; a node lists in ``LIVE_KEYS`` the keys it
+can apply while running, every other change is refused with a reason.
+
+:func:`run_node` is the Jazzy-style ``main()`` body: init, build, spin, and on Ctrl-C,
+SIGTERM or an external shutdown destroy the node and shut down. A node that cannot start
+(bad parameter, missing model or database) logs one fatal line and exits with status 1.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import traceback
+from collections.abc import Callable, Sequence
+from typing import Any, ClassVar
+
+import rclpy
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+
+from lc2_core.config import Config, NodesConfig, config_from_dict, flatten, unflatten
+from lc2_core.errors import Lc2Error
+from lc2_ros.diagnostics import NodeDiagnostics
+from lc2_ros.params import config_keys, declare_config
+
+__all__ = ["InputDropped", "Lc2Node", "odom_qos", "points_qos", "reliable_qos", "run_node",
+           "stream_qos"]
+
+
+def stream_qos(nodes: NodesConfig) -> QoSProfile:
+    """Publishers and internal subscriptions: keep-last ``qos_depth``, ``nodes.reliable``."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=nodes.qos_depth,
+                      reliability=(ReliabilityPolicy.RELIABLE if nodes.reliable
+                                   else ReliabilityPolicy.BEST_EFFORT),
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def reliable_qos(nodes: NodesConfig) -> QoSProfile:
+    """Reliable keep-last ``qos_depth`` (low-rate outputs that must not be lost)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=nodes.qos_depth,
+                      reliability=ReliabilityPolicy.RELIABLE)
+
+
+def points_qos(nodes: NodesConfig) -> QoSProfile:
+    """The points subscription: sensor-data profile (best effort) unless turned off."""
+    if not nodes.points_sensor_qos:
+        return reliable_qos(nodes)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=nodes.qos_depth,
+                      reliability=qos_profile_sensor_data.reliability,
+                      durability=qos_profile_sensor_data.durability)
+
+
+def odom_qos(nodes: NodesConfig) -> QoSProfile:
+    """The odom subscription: best effort with ``odom_sensor_qos``, else ``stream_qos``."""
+    if nodes.odom_sensor_qos:
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=nodes.qos_depth,
+                          reliability=ReliabilityPolicy.BEST_EFFORT)
+    return stream_qos(nodes)
+
+
+class InputDropped(Lc2Error):
+    """Raised by a node's message handler to drop the message for ``reason``."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+class Lc2Node(Node):
+    """Base of the lc2 nodes: validated config in ``self.cfg``, diagnostics in ``self.diag``.
+
+    Args:
+        name: default node name.
+        **kwargs: passed to :class:`rclpy.node.Node` (``context``, ``parameter_overrides``,
+            ``namespace``, ``cli_args`` ...).
+
+    Raises:
+        ConfigError: an invalid parameter (the node is destroyed before raising).
+    """
+
+    #: Keys this node applies at run time (see :meth:`apply_live`); others need a restart.
+    LIVE_KEYS: ClassVar[frozenset[str]] = frozenset()
+
+    def __init__(self, name: str, **kwargs: Any) -> None:
+        super().__init__(name, **kwargs)
+        try:
+            self.cfg: Config = declare_config(self)
+        except Lc2Error:
+            self.destroy_node()
+            raise
+        self._keys = frozenset(config_keys())
+        self._core_lock = threading.Lock()
+        nodes = self.cfg.nodes
+        self.diag = NodeDiagnostics(self, nodes.diagnostics_period_s, nodes.log_throttle_s)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def subscribe(self, msg_type: Any, topic: str, handler: Callable[[Any], None],
+                  qos: QoSProfile, reason: str) -> Any:
+        """A subscription whose handler is counted, timed and guarded.
+
+        An :class:`~lc2_core.errors.Lc2Error` from ``handler`` drops the message with the
+        error's own ``reason`` attribute when it has one, else with ``reason``; any other
+        exception is a bug: it is counted as ``internal_error`` and logged with its
+        traceback (rate-limited), and the node carries on.
+
+        Each subscription has its own callback group, so a multi-threaded executor serves
+        every topic fairly (one busy topic cannot starve another's queue); the handlers
+        themselves run one at a time under the node's lock, since they share the core.
+        """
+        def callback(msg: Any) -> None:
+            self.diag.received(topic)
+            try:
+                with self._core_lock, self.diag.timed():
+                    handler(msg)
+            except Lc2Error as exc:
+                self.diag.dropped(getattr(exc, "reason", None) or reason, str(exc))
+            except Exception as exc:
+                self.diag.dropped("internal_error", f"{type(exc).__name__}: {exc}")
+                self.diag.warn("internal_error_trace", traceback.format_exc())
+
+        return self.create_subscription(msg_type, topic, callback, qos,
+                                        callback_group=MutuallyExclusiveCallbackGroup())
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        changed = {p.name: p.value for p in params if p.name in self._keys}
+        if not changed:
+            return SetParametersResult(successful=True)
+        frozen = sorted(set(changed) - self.LIVE_KEYS)
+        if frozen:
+            return self._refuse(f"{', '.join(frozen)} cannot change while the node runs; "
+                                "restart it with the new value")
+        flat = flatten(self.cfg)
+        flat.update({k: list(v) if isinstance(v, tuple | list) else v
+                     for k, v in changed.items()})
+        try:
+            new = config_from_dict(unflatten(flat))
+            with self._core_lock:
+                self.apply_live(new, frozenset(changed))
+        except Lc2Error as exc:
+            return self._refuse(str(exc))
+        self.cfg = new
+        return SetParametersResult(successful=True)
+
+    def _refuse(self, reason: str) -> SetParametersResult:
+        self.diag.dropped("bad_parameter", reason)
+        return SetParametersResult(successful=False, reason=reason)
+
+    def apply_live(self, cfg: Config, keys: frozenset[str]) -> None:
+        """Apply a validated runtime change of ``keys`` (all in ``LIVE_KEYS``).
+
+        Raises:
+            Lc2Error: the change cannot be applied (it is refused; the node keeps its state).
+        """
+
+    def close(self) -> None:
+        """Release resources before the node is destroyed (override to save state)."""
+
+
+def run_node(factory: Callable[[], Lc2Node], args: Sequence[str] | None = None) -> int:
+    """Jazzy-style main: init, build the node, spin until Ctrl-C / SIGTERM, clean up.
+
+    Returns:
+        0 after a normal shutdown, 1 when the node could not start.
+    """
+    rclpy.init(args=list(args) if args is not None else sys.argv)
+    node: Lc2Node | None = None
+    try:
+        node = factory()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Lc2Error as exc:
+        rclpy.logging.get_logger("lc2").fatal(f"cannot start: {exc}")
+        return 1
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

@@ -1,0 +1,94 @@
+"""encoder_node: range images (and optionally camera disparities) -> place descriptors.
+
+Subscribes ``lc2/range_image`` (sensor_msgs/Image ``32FC1``, range in metres, the size of
+the configured sensor / projection) and, with ``nodes.camera_queries``, ``camera/disparity``
+(Image ``32FC1``, unscaled disparity, any size). Publishes ``lc2/descriptor``: Image
+``32FC1`` of 1 x D, header copied from the source image. The model loads at start
+(``model.weights`` or the shipped light model) with the inference path ``model.inference``
+(``auto`` keeps the fastest path within ``model.tolerance`` of eager fp32) on
+``model.device`` (``auto`` = CUDA when present); a model that cannot be loaded is one fatal
+error naming the directory. The core is :class:`lc2_core.pipeline.EncoderStage`.
+
+Dropped inputs (by reason in ``/diagnostics``): ``wrong_encoding``, ``wrong_image_size``,
+``malformed_image`` (data length / step), ``bad_image`` (e.g. NaN in a disparity the model
+refuses).
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import numpy as np
+from sensor_msgs.msg import Image
+
+from lc2_core.errors import MessageError
+from lc2_core.pipeline import EncoderStage
+from lc2_core.sensors import lidar_from_config
+from lc2_ros.common import InputDropped, Lc2Node, run_node, stream_qos
+from lc2_ros.conversions import array_to_image, image_to_array
+
+__all__ = ["EncoderNode", "main"]
+
+OUT = "lc2/descriptor"
+
+
+class EncoderNode(Lc2Node):
+    """Loads the encoder once; one forward pass per incoming image."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("encoder_node", **kwargs)
+        lidar = lidar_from_config(self.cfg.sensor)
+        self.shape = (self.cfg.projection.height or lidar.beams,
+                      self.cfg.projection.width or lidar.columns)
+        try:
+            self.stage = EncoderStage(self.cfg)
+            self.stage.warmup()
+        except BaseException:
+            self.destroy_node()
+            raise
+        qos = stream_qos(self.cfg.nodes)
+        self.pub = self.create_publisher(Image, OUT, qos)
+        self.subscribe(Image, "lc2/range_image", self._on_range, qos, "bad_image")
+        if self.cfg.nodes.camera_queries:
+            self.subscribe(Image, "camera/disparity", self._on_disparity, qos, "bad_image")
+        enc = self.stage.model.range_encoder
+        self.get_logger().info(f"encoder {enc.name} ({enc.variant}/{enc.pooling}, D={enc.dim}, "
+                               f"inference {enc.inference}, device {enc.device})")
+
+    def _image(self, msg: Image, shape: tuple[int, int] | None) -> np.ndarray:
+        if msg.encoding != "32FC1":
+            raise InputDropped("wrong_encoding", f"expected a 32FC1 image, got "
+                               f"{msg.encoding!r}")
+        if shape is not None and (msg.height, msg.width) != shape:
+            raise InputDropped("wrong_image_size", f"range image is {msg.height} x {msg.width}, "
+                               f"expected {shape[0]} x {shape[1]} (sensor / projection)")
+        if msg.height < 8 or msg.width < 8:
+            raise InputDropped("wrong_image_size", f"image of {msg.height} x {msg.width} is "
+                               "too small")
+        try:
+            return image_to_array(msg)
+        except MessageError as exc:
+            raise InputDropped("malformed_image", str(exc)) from None
+
+    def _on_range(self, msg: Image) -> None:
+        desc = self.stage.encode_range(self._image(msg, self.shape))
+        self._publish(desc, msg)
+
+    def _on_disparity(self, msg: Image) -> None:
+        desc = self.stage.encode_disparity(self._image(msg, None))
+        self._publish(desc, msg)
+
+    def _publish(self, desc: np.ndarray, src: Image) -> None:
+        self.pub.publish(array_to_image(desc.reshape(1, -1).astype(np.float32), src.header,
+                                        "32FC1"))
+        self.diag.published(OUT)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console entry point (``ros2 run lc2 encoder_node`` / ``lc2-encoder-node``)."""
+    return run_node(EncoderNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,197 @@
+"""Bring-up of the four lc2 nodes without ros2 launch (which has no wheels here).
+
+Two modes, the same nodes, parameters and remaps:
+
+* in one process (default): every node in one rclpy context on a
+  :class:`~rclpy.executors.MultiThreadedExecutor`. Messages between the nodes still go
+  through the middleware, but without crossing processes (cheapest latency).
+* ``processes``: one Python process per node (``python -m lc2_ros.<node>``), for isolation.
+  The children run in their own session and get SIGTERM when the launcher dies
+  (``PR_SET_PDEATHSIG``), so none is left behind even if the launcher is killed.
+
+Ctrl-C or SIGTERM stops everything: in one process rclpy's signal handler shuts the context
+down and the executor returns; with processes the launcher forwards SIGINT, waits
+``grace_s`` and then terminates / kills what is left. A node that cannot start (bad
+parameter, missing model or database) is a one-line fatal error and stops the launch with
+status 1.
+
+The parameters file defaults to the shipped ``config/lc2.yaml`` (``/**: ros__parameters``,
+so it configures every node); remaps are ``from:=to`` pairs applied to all nodes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import importlib
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from lc2_core.config import default_config_path
+from lc2_core.errors import ConfigError, Lc2Error
+
+__all__ = ["NODES", "create_nodes", "ros_arguments", "run_in_process", "run_processes"]
+
+log = logging.getLogger(__name__)
+
+#: node name -> "module:class", in data-flow order.
+NODES: dict[str, str] = {
+    "range_image_node": "lc2_ros.range_image_node:RangeImageNode",
+    "encoder_node": "lc2_ros.encoder_node:EncoderNode",
+    "retrieval_node": "lc2_ros.retrieval_node:RetrievalNode",
+    "pose_graph_node": "lc2_ros.pose_graph_node:PoseGraphNode",
+}
+
+_PR_SET_PDEATHSIG = 1
+
+
+def ros_arguments(params_file: str | Path | None = None, remaps: Sequence[str] = (),
+                  extra: Sequence[str] = ()) -> list[str]:
+    """``--ros-args --params-file F -r a:=b ...`` for the given file and remaps.
+
+    Raises:
+        ConfigError: a params file that does not exist, or a remap without ``:=``.
+    """
+    path = Path(params_file) if params_file else default_config_path()
+    if not path.is_file():
+        raise ConfigError(f"params file {path} does not exist")
+    args = ["--ros-args", "--params-file", str(path)]
+    for remap in remaps:
+        src, sep, dst = remap.partition(":=")
+        if not sep or not src or not dst:
+            raise ConfigError(f"remap {remap!r} must look like from:=to")
+        args += ["-r", remap]
+    return args + list(extra)
+
+
+def create_nodes(context: Any, names: Sequence[str] | None = None) -> list[Any]:
+    """Construct the named nodes (default all four) in ``context``.
+
+    Parameters and remaps come from the context's global arguments. When one node fails,
+    the ones already built are destroyed and the error is raised.
+
+    Raises:
+        Lc2Error: a node could not start (its message names the key or file).
+    """
+    nodes: list[Any] = []
+    try:
+        for name in names or NODES:
+            module, cls = NODES[name].split(":")
+            nodes.append(getattr(importlib.import_module(module), cls)(context=context))
+    except BaseException:
+        for node in nodes:
+            node.destroy_node()
+        raise
+    return nodes
+
+
+def run_in_process(params_file: str | Path | None = None, remaps: Sequence[str] = (),
+                   extra: Sequence[str] = (), threads: int = 4) -> int:
+    """All four nodes in this process on a multi-threaded executor, until Ctrl-C / SIGTERM.
+
+    Returns:
+        0 after a clean stop, 1 when a node could not start.
+    """
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    args = ros_arguments(params_file, remaps, extra)
+    context = Context()
+    rclpy.init(args=["lc2-launch", *args], context=context,
+               signal_handler_options=SignalHandlerOptions.ALL)
+    nodes: list[Any] = []
+    executor = MultiThreadedExecutor(num_threads=threads, context=context)
+    try:
+        nodes = create_nodes(context)
+        for node in nodes:
+            executor.add_node(node)
+        rclpy.logging.get_logger("lc2.launch").info(
+            f"running {', '.join(n.get_name() for n in nodes)} in one process")
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Lc2Error as exc:
+        rclpy.logging.get_logger("lc2.launch").fatal(f"cannot start: {exc}")
+        return 1
+    except Exception:
+        if context.ok():
+            raise
+        # Ctrl-C / SIGTERM during start-up shut the context down under a node being built
+        rclpy.logging.get_logger("lc2.launch").info("interrupted while starting")
+    finally:
+        executor.shutdown(timeout_sec=2.0)
+        for node in nodes:
+            node.close()
+            node.destroy_node()
+        context.try_shutdown()
+    return 0
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def run_processes(params_file: str | Path | None = None, remaps: Sequence[str] = (),
+                  extra: Sequence[str] = (), grace_s: float = 5.0) -> int:
+    """Each node in its own process, until Ctrl-C / SIGTERM or a node exits.
+
+    Returns:
+        0 after a clean stop; the exit status of the first node that failed otherwise.
+    """
+    args = ros_arguments(params_file, remaps, extra)
+    stop = {"signal": 0}
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop["signal"] = signum
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    status = 0
+    try:
+        for name in NODES:
+            module = NODES[name].split(":")[0]
+            procs[name] = subprocess.Popen([sys.executable, "-m", module, *args],
+                                           start_new_session=True,
+                                           preexec_fn=_die_with_parent)
+            log.info("started %s (pid %d)", name, procs[name].pid)
+        while not stop["signal"]:
+            failed = [(n, p.returncode) for n, p in procs.items() if p.poll() is not None]
+            if failed:
+                name, code = failed[0]
+                log.error("%s exited with status %s; stopping the others", name, code)
+                status = code or 1
+                break
+            time.sleep(0.1)
+    finally:
+        _stop_all(procs, grace_s)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return status
+
+
+def _stop_all(procs: dict[str, subprocess.Popen[bytes]], grace_s: float) -> None:
+    """SIGINT every live child, then SIGTERM and SIGKILL what outlives the grace period."""
+    for sig, wait_s in ((signal.SIGINT, grace_s), (signal.SIGTERM, 1.0),
+                        (signal.SIGKILL, 1.0)):
+        alive = [p for p in procs.values() if p.poll() is None]
+        if not alive:
+            return
+        for p in alive:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, sig)
+        end = time.monotonic() + wait_s
+        while time.monotonic() < end and any(p.poll() is None for p in alive):
+            time.sleep(0.05)
+        if sig != signal.SIGINT:
+            log.warning("had to send %s to %s", signal.Signals(sig).name,
+                        ", ".join(n for n, p in procs.items() if p in alive))

@@ -1,0 +1,266 @@
+"""pose_graph_node: odometry + loop candidates -> globally corrected pose (GTSAM, iSAM2).
+
+Subscribes ``odom`` (nav_msgs/Odometry, ``T_odom_base``) and ``lc2/loop_candidates`` (the
+retrieval node's PointCloud2 table). Publishes, all in ``nodes.map_frame``:
+
+* ``lc2/odom_corrected`` nav_msgs/Odometry, one per odometry message: ``T_map_odom @
+  T_odom_base``, the input's twist, the pose covariance of the latest keyframe;
+* ``lc2/global_pose`` geometry_msgs/PoseWithCovarianceStamped after every keyframe and loop
+  update: the latest keyframe's corrected pose with its marginal covariance from the graph
+  (ROS order x y z roll pitch yaw, parent-frame axes);
+* ``lc2/map_to_odom`` geometry_msgs/TransformStamped (``map -> odom``), and on ``/tf`` when
+  tf2_ros is importable and ``nodes.publish_tf``;
+* ``lc2/path`` nav_msgs/Path of the corrected keyframes (at most every
+  ``nodes.path_period_s``, and after every loop update);
+* ``lc2/loops`` visualization_msgs/MarkerArray: one arrow per loop from its corrected
+  keyframe to its geotag, green accepted, red rejected, yellow pending.
+
+Persistence: with ``nodes.graph_path`` set, the graph is reloaded at start when the file
+exists (a corrupt file is a fatal error naming it), saved by the ``lc2/save_graph`` service
+(std_srvs/Trigger) and at shutdown, so a restarted node resumes with its accepted loops.
+The core is :class:`lc2_core.pipeline.PoseGraphStage`.
+
+Dropped inputs: ``bad_odometry``, the odometry-order reasons (``stamp_backwards``,
+``stamp_jump``, ``odom_jump``), ``malformed_candidates`` (not a candidate table),
+``bad_candidate`` (non-finite geotag ...), ``no_keyframe`` (candidates for a stamp with no
+keyframe), ``candidates_overflow``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from builtin_interfaces.msg import Duration
+from geometry_msgs.msg import Point, PoseStamped, PoseWithCovarianceStamped, TransformStamped
+from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
+from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker, MarkerArray
+
+from lc2_core.errors import Lc2Error, MessageError
+from lc2_core.pipeline import LoopResult, PoseGraphStage
+from lc2_core.posegraph.candidates import LoopCandidate
+from lc2_ros.common import InputDropped, Lc2Node, odom_qos, run_node, stream_qos
+from lc2_ros.conversions import (
+    cloud_to_array,
+    make_header,
+    matrix_to_odometry,
+    matrix_to_pose,
+    matrix_to_transform,
+    odometry_to_matrix,
+    stamp_to_ns,
+)
+
+__all__ = ["PoseGraphNode", "candidates_from_table", "main"]
+
+_COLORS = {0: (1.0, 0.85, 0.0), 1: (0.1, 0.9, 0.2), 2: (0.95, 0.1, 0.1)}
+
+
+def candidates_from_table(msg: PointCloud2) -> list[LoopCandidate]:
+    """The retrieval node's candidate table -> loop candidates (stamp = header stamp).
+
+    Raises:
+        InputDropped: ``malformed_candidates`` (bad layout, missing fields) or
+            ``bad_candidate`` (a row the graph refuses, e.g. a non-finite geotag).
+    """
+    try:
+        table = cloud_to_array(msg).reshape(-1)
+    except MessageError as exc:
+        raise InputDropped("malformed_candidates", str(exc)) from None
+    names = table.dtype.names or ()
+    missing = [f for f in ("x", "y", "z", "db_index", "rank") if f not in names]
+    if missing:
+        raise InputDropped("malformed_candidates", f"candidate table lacks field(s) "
+                           f"{', '.join(missing)}; has {', '.join(names) or 'none'}")
+    stamp = stamp_to_ns(msg.header.stamp) * 1e-9
+    out = []
+    for row in table:
+        try:
+            out.append(LoopCandidate(
+                stamp, -1, int(row["db_index"]), float(row["x"]), float(row["y"]),
+                float(row["z"]), yaw=float(row["yaw"]) if "yaw" in names else float("nan"),
+                distance=float(row["distance"]) if "distance" in names else float("nan"),
+                rank=int(row["rank"])))
+        except Lc2Error as exc:
+            raise InputDropped("bad_candidate", str(exc)) from None
+    return out
+
+
+def _tf_broadcaster(node: Lc2Node) -> Any | None:
+    try:
+        from tf2_ros import TransformBroadcaster
+    except ImportError:
+        return None
+    return TransformBroadcaster(node)
+
+
+class PoseGraphNode(Lc2Node):
+    """The online graph; publishes the correction on every odometry message."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("pose_graph_node", **kwargs)
+        try:
+            self.stage = PoseGraphStage(self.cfg, self._load_graph())
+        except BaseException:
+            self.destroy_node()
+            raise
+        nodes = self.cfg.nodes
+        qos = stream_qos(nodes)
+        self.pub_odom = self.create_publisher(Odometry, "lc2/odom_corrected", qos)
+        self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, "lc2/global_pose", qos)
+        self.pub_path = self.create_publisher(PathMsg, "lc2/path", qos)
+        self.pub_tf = self.create_publisher(TransformStamped, "lc2/map_to_odom", qos)
+        self.pub_loops = self.create_publisher(MarkerArray, "lc2/loops", qos)
+        self.tf = _tf_broadcaster(self) if nodes.publish_tf else None
+        self.create_service(Trigger, "lc2/save_graph", self._on_save)
+        self.subscribe(Odometry, "odom", self._on_odom, odom_qos(nodes), "bad_odometry")
+        self.subscribe(PointCloud2, "lc2/loop_candidates", self._on_candidates, qos,
+                       "malformed_candidates")
+        self._cov = np.zeros((6, 6))
+        self._path_t = 0.0
+        self._last_stamp_ns = 0
+        self.get_logger().info(
+            f"pose graph: {len(self.stage.graph)} keyframes resumed, rejection "
+            f"{self.cfg.pose_graph.rejection}, tf2_ros {'on' if self.tf else 'off'}")
+
+    def _load_graph(self) -> Any | None:
+        from lc2_core.posegraph.online import OnlinePoseGraph
+
+        path = self.cfg.nodes.graph_path
+        if not path or not Path(path).exists():
+            return None
+        graph = OnlinePoseGraph.load(path, self.cfg.pose_graph)
+        self.get_logger().info(f"resumed graph {path}: {len(graph)} keyframes, "
+                               f"{sum(r.status == 1 for r in graph.loops)} accepted loops")
+        return graph
+
+    # ------------------------------------------------------------------ inputs
+
+    def _on_odom(self, msg: Odometry) -> None:
+        res = self.stage.on_odom(stamp_to_ns(msg.header.stamp), odometry_to_matrix(msg))
+        self._last_stamp_ns = res.stamp_ns
+        map_frame = self.cfg.nodes.map_frame
+        child = msg.child_frame_id or self.cfg.nodes.base_frame
+        if res.keyframe >= 0 or res.loops:
+            self._graph_changed(bool(res.loops))
+        out = matrix_to_odometry(res.corrected, make_header(msg.header.stamp, map_frame), child,
+                                 self._cov)
+        out.twist = msg.twist
+        self.pub_odom.publish(out)
+        self.diag.published("lc2/odom_corrected")
+        for exc in res.failed:
+            self.diag.dropped(exc.reason, str(exc))
+        if res.loops:
+            self._publish_loops(res.loops[-1])
+
+    def _on_candidates(self, msg: PointCloud2) -> None:
+        cands = candidates_from_table(msg)
+        res = self.stage.on_candidates(stamp_to_ns(msg.header.stamp), cands)
+        if res is not None:
+            self._graph_changed(True)
+            self._publish_loops(res)
+
+    # ------------------------------------------------------------------ outputs
+
+    def _graph_changed(self, loops: bool) -> None:
+        """Publish the global pose, map -> odom and (throttled) the path."""
+        stamp_ns, pose, self._cov = self.stage.latest()
+        nodes = self.cfg.nodes
+        msg = PoseWithCovarianceStamped(header=make_header(stamp_ns, nodes.map_frame))
+        msg.pose.pose = matrix_to_pose(pose)
+        msg.pose.covariance = self._cov.reshape(36).tolist()
+        self.pub_pose.publish(msg)
+        self.diag.published("lc2/global_pose")
+        tf = matrix_to_transform(self.stage.map_to_odom,
+                                 make_header(max(stamp_ns, self._last_stamp_ns),
+                                             nodes.map_frame), nodes.odom_frame)
+        self.pub_tf.publish(tf)
+        self.diag.published("lc2/map_to_odom")
+        if self.tf is not None:
+            self.tf.sendTransform(tf)
+        now = time.monotonic()
+        if loops or now - self._path_t >= nodes.path_period_s:
+            self._path_t = now
+            self._publish_path()
+
+    def _publish_path(self) -> None:
+        frame = self.cfg.nodes.map_frame
+        msg = PathMsg(header=make_header(self._last_stamp_ns, frame))
+        for stamp, pose in zip(self.stage.graph.stamps, self.stage.corrected_keyframes(),
+                               strict=True):
+            msg.poses.append(PoseStamped(header=make_header(round(stamp * 1e9), frame),
+                                         pose=matrix_to_pose(pose)))
+        self.pub_path.publish(msg)
+        self.diag.published("lc2/path")
+
+    def _publish_loops(self, res: LoopResult) -> None:
+        """All loops as arrows keyframe -> geotag, coloured by status."""
+        frame = self.cfg.nodes.map_frame
+        poses = self.stage.corrected_keyframes()
+        out = MarkerArray()
+        for i, rec in enumerate(self.stage.graph.loops):
+            m = Marker(header=make_header(round(rec.candidate.query_stamp * 1e9), frame),
+                       ns="lc2_loops", id=i, type=Marker.ARROW, action=Marker.ADD)
+            a = poses[rec.keyframe, :3, 3]
+            m.points = [Point(x=float(a[0]), y=float(a[1]), z=float(a[2])),
+                        Point(x=rec.candidate.x, y=rec.candidate.y, z=rec.candidate.z)]
+            m.scale.x, m.scale.y, m.scale.z = 0.2, 0.5, 0.5
+            m.color.r, m.color.g, m.color.b = _COLORS.get(rec.status, (0.5, 0.5, 0.5))
+            m.color.a = 0.9
+            m.pose.orientation.w = 1.0
+            m.lifetime = Duration()
+            out.markers.append(m)
+        self.pub_loops.publish(out)
+        self.diag.published("lc2/loops")
+        accepted = sum(r.status == 1 for r in res.records)
+        if res.records:
+            self.get_logger().debug(f"query {res.stamp_ns * 1e-9:.3f}: {accepted} of "
+                                    f"{len(res.records)} loops accepted")
+
+    # ------------------------------------------------------------------ persistence
+
+    def save(self) -> str:
+        """Save the graph to ``nodes.graph_path``; returns what was done.
+
+        Raises:
+            Lc2Error: no path configured.
+        """
+        path = self.cfg.nodes.graph_path
+        if not path:
+            raise InputDropped("bad_request", "nodes.graph_path is not set")
+        self.stage.graph.save(path)
+        return f"saved {len(self.stage.graph)} keyframes and {len(self.stage.graph.loops)} " \
+               f"loops to {path}"
+
+    def _on_save(self, _request: Trigger.Request, response: Trigger.Response
+                 ) -> Trigger.Response:
+        try:
+            with self._core_lock:  # not while a message handler changes the graph
+                response.message = self.save()
+            response.success = True
+        except (Lc2Error, OSError) as exc:
+            response.success, response.message = False, str(exc)
+            self.diag.dropped("save_failed", str(exc))
+        return response
+
+    def close(self) -> None:
+        """Save the graph at shutdown when ``nodes.graph_path`` is set."""
+        if self.cfg.nodes.graph_path and len(self.stage.graph):
+            try:
+                self.get_logger().info(self.save())
+            except (Lc2Error, OSError) as exc:
+                self.get_logger().error(f"could not save the graph: {exc}")
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console entry point (``ros2 run lc2 pose_graph_node`` / ``lc2-pose-graph-node``)."""
+    return run_node(PoseGraphNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

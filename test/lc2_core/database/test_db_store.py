@@ -1,0 +1,251 @@
+"""Database format: round trip, checksums, atomic (crash-safe) writes, append, encoder
+identity, search and the radius prior, on descriptors with known geometry."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lc2_core.config import DatabaseConfig
+from lc2_core.database import (
+    DatabaseError,
+    EncoderInfo,
+    EncoderMismatchError,
+    IntegrityError,
+    PartData,
+    append_database,
+    candidates,
+    create_database,
+    index_spec,
+    load_database,
+    search,
+    verify_database,
+    write_index,
+)
+from lc2_core.database import store as store_mod
+
+ENC = EncoderInfo("light-netvlad", "ab" * 32, 64, "disparity")
+ORIGIN = (48.1, 11.5, 500.0)
+
+
+def _unit(rng: np.random.Generator, n: int, d: int = 64) -> np.ndarray:
+    x = rng.standard_normal((n, d)).astype(np.float32)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def _part(name: str, n: int, seed: int, x0: float = 0.0) -> PartData:
+    rng = np.random.default_rng(seed)
+    geo = np.full((n, 8), np.nan)
+    geo[:, 0] = np.arange(n) * 0.5
+    geo[:, 4] = x0 + np.arange(n) * 2.0  # entries every 2 m along x
+    geo[:, 5] = 1.0
+    geo[:, 6] = 0.0
+    geo[:, 7] = 0.25
+    geo[:, 1:4] = [ORIGIN[0], ORIGIN[1], ORIGIN[2]]
+    return PartData(name, f"test:{name}", _unit(rng, n), geo, [f"{name}/{i:04d}" for i in range(n)])
+
+
+def test_db_round_trip_and_self_retrieval(tmp_path: Path) -> None:
+    part = _part("day2", 50, 0)
+    create_database(tmp_path / "db", part, ENC, ORIGIN)
+    db = load_database(tmp_path / "db", encoder=ENC)
+    assert len(db) == 50 and db.dim == 64 and db.origin == ORIGIN
+    np.testing.assert_array_equal(db.descriptors, part.descriptors)
+    np.testing.assert_array_equal(db.xyz, part.geotags[:, 4:7])
+    assert db.name(7) == "day2/0007" and db.part_of(49) == "day2"
+    res = search(db, part.descriptors, 5)
+    np.testing.assert_array_equal(res.indices[:, 0], np.arange(50))  # itself at rank 1
+    np.testing.assert_allclose(res.distances[:, 0], 0.0, atol=1e-3)
+    assert (np.diff(res.distances, axis=1) >= 0).all()
+    cand = candidates(db, res, row=3)
+    assert cand[0].db_index == 3 and cand[0].rank == 0 and cand[0].name == "day2/0003"
+    assert cand[0].xyz == (6.0, 1.0, 0.0) and cand[0].yaw == 0.25
+    man = json.loads((tmp_path / "db" / "manifest.json").read_text())
+    assert man["count"] == 50 and man["encoder"]["weights_sha256"] == "ab" * 32
+    assert all(len(e["sha256"]) == 64 for e in man["files"].values())
+    assert verify_database(tmp_path / "db").ok
+
+
+def test_db_distance_matches_hand_computed(tmp_path: Path) -> None:
+    desc = np.eye(4, 64, dtype=np.float32)
+    part = PartData("a", "t", desc, _part("a", 4, 0).geotags, ["0", "1", "2", "3"])
+    db = create_database(tmp_path / "db", part, ENC, ORIGIN)
+    q = (desc[0] + desc[1]) / np.sqrt(2, dtype=np.float32)
+    res = search(db, q, 4)
+    assert set(res.indices[0, :2]) == {0, 1}
+    # |q - e0|^2 = 2 - 2 / sqrt(2); |q - e2| = sqrt(2)
+    np.testing.assert_allclose(res.distances[0], [np.sqrt(2 - np.sqrt(2))] * 2 + [np.sqrt(2)] * 2,
+                               rtol=1e-5)
+
+
+def test_db_tampered_file_detected(tmp_path: Path) -> None:
+    create_database(tmp_path / "db", _part("day2", 20, 1), ENC, ORIGIN)
+    man = json.loads((tmp_path / "db" / "manifest.json").read_text())
+    fname = next(f for f in man["files"] if f.endswith("-descriptors.npy"))
+    raw = bytearray((tmp_path / "db" / fname).read_bytes())
+    raw[-5] ^= 0x01  # one bit of one descriptor
+    (tmp_path / "db" / fname).write_bytes(bytes(raw))
+    with pytest.raises(IntegrityError, match="sha256"):
+        load_database(tmp_path / "db")
+    report = verify_database(tmp_path / "db")
+    assert not report.ok and "sha256" in report.problems[0]
+    (tmp_path / "db" / fname).write_bytes(bytes(raw[:-4]))  # truncated
+    with pytest.raises(IntegrityError, match="bytes"):
+        load_database(tmp_path / "db")
+
+
+def test_db_killed_build_leaves_old_database(tmp_path: Path,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "db"
+    old = _part("day1", 30, 2)
+    create_database(path, old, ENC, ORIGIN)
+    before = sorted([*(p.name for p in path.iterdir()), ".lc2-writer.lock"])
+    real = store_mod._write_npy
+    calls = {"n": 0}
+
+    def dying(directory: Path, fname: str, array: np.ndarray) -> dict:
+        calls["n"] += 1
+        if calls["n"] == 2:  # after the descriptors were written, before the geotags
+            raise KeyboardInterrupt("killed mid-write")
+        return real(directory, fname, array)
+
+    monkeypatch.setattr(store_mod, "_write_npy", dying)
+    with pytest.raises(KeyboardInterrupt):
+        create_database(path, _part("day2", 40, 3), ENC, ORIGIN, overwrite=True)
+    calls["n"] = 0
+    with pytest.raises(KeyboardInterrupt):
+        append_database(path, _part("day3", 10, 4), ENC)
+    calls["n"] = 0
+    with pytest.raises(KeyboardInterrupt):  # a fresh build leaves nothing at all
+        create_database(tmp_path / "new", _part("x", 5, 5), ENC, ORIGIN)
+    assert not (tmp_path / "new").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["db"]
+    monkeypatch.setattr(store_mod, "_write_npy", real)
+    db = load_database(path, encoder=ENC)
+    np.testing.assert_array_equal(db.descriptors, old.descriptors)
+    assert sorted(p.name for p in path.iterdir()) == before
+    assert verify_database(path).ok
+
+
+def test_db_stale_files_reported_then_collected(tmp_path: Path) -> None:
+    path = tmp_path / "db"
+    create_database(path, _part("day1", 10, 2), ENC, ORIGIN)
+    (path / "p0001-0123abcd-descriptors.npy").write_bytes(b"left by a kill -9")
+    report = verify_database(path)
+    assert report.ok and "unreferenced file p0001-0123abcd" in report.warnings[0]
+    append_database(path, _part("day2", 5, 3), ENC)
+    assert not (path / "p0001-0123abcd-descriptors.npy").exists()
+    assert verify_database(path).warnings == []
+
+
+def test_db_encoder_mismatch_refused(tmp_path: Path) -> None:
+    create_database(tmp_path / "db", _part("day2", 10, 6), ENC, ORIGIN)
+    other = EncoderInfo("light-netvlad", "cd" * 32, 64, "disparity")
+    with pytest.raises(EncoderMismatchError, match="weights sha256 abababababab"):
+        load_database(tmp_path / "db", encoder=other)
+    with pytest.raises(EncoderMismatchError, match=r"64-dimensional .* produces 128"):
+        load_database(tmp_path / "db", encoder=EncoderInfo("x", "ab" * 32, 128, "disparity"))
+    with pytest.raises(EncoderMismatchError, match="range encoder"):
+        load_database(tmp_path / "db", encoder=EncoderInfo("x", "ab" * 32, 64, "range"))
+    with pytest.raises(EncoderMismatchError):
+        append_database(tmp_path / "db", _part("day3", 5, 7), other)
+
+
+def test_db_append_keeps_manifest_consistent(tmp_path: Path) -> None:
+    path = tmp_path / "db"
+    a, b = _part("day1", 30, 8), _part("day2", 20, 9, x0=1000.0)
+    create_database(path, a, ENC, ORIGIN, index={"kind": "ivf", "nlist": 2, "nprobe": 2})
+    files_a = {f: e for f, e in json.loads((path / "manifest.json").read_text())["files"].items()
+               if f.startswith("p0000")}
+    db = append_database(path, b, ENC)
+    assert len(db) == 50 and db.ann is not None and db.ann.ntotal == 50
+    man = json.loads((path / "manifest.json").read_text())
+    assert man["count"] == 50 and [p["name"] for p in man["parts"]] == ["day1", "day2"]
+    assert [p["count"] for p in man["parts"]] == [30, 20]
+    assert {f: man["files"][f] for f in files_a} == files_a  # old part untouched
+    assert sorted([*man["files"], "manifest.json", ".lc2-writer.lock"]) == \
+        sorted(p.name for p in path.iterdir())
+    db = load_database(path)
+    np.testing.assert_array_equal(db.descriptors[30:], b.descriptors)
+    assert db.name(30) == "day2/0000" and db.part_of(30) == "day2"
+    res = search(db, b.descriptors, 1)
+    np.testing.assert_array_equal(res.indices[:, 0], np.arange(30, 50))
+    assert verify_database(path).ok
+    with pytest.raises(DatabaseError, match="already has a part named 'day2'"):
+        append_database(path, b, ENC)
+
+
+def test_db_radius_prior_filters(tmp_path: Path) -> None:
+    part = _part("day2", 50, 10)  # x = 0, 2, ..., 98; y = 1
+    db = create_database(tmp_path / "db", part, ENC, ORIGIN)
+    res = search(db, part.descriptors[[40]], 10, prior_xy=np.array([20.0, 1.0]), radius_m=5.0)
+    got = res.indices[0][res.indices[0] >= 0]
+    assert sorted(got.tolist()) == [8, 9, 10, 11, 12]  # x in [15, 25]
+    assert (res.indices[0, 5:] == -1).all() and np.isinf(res.distances[0, 5:]).all()
+    res = search(db, part.descriptors[[10]], 3, prior_xy=np.array([20.0, 1.0]), radius_m=5.0)
+    assert res.indices[0, 0] == 10 and res.distances[0, 0] < 1e-3
+    res = search(db, part.descriptors[[10]], 3, prior_xy=np.array([500.0, 0.0]), radius_m=5.0)
+    assert (res.indices == -1).all()
+
+
+@pytest.mark.parametrize("kind", ["ivf", "hnsw"])
+def test_db_ann_index_stored_and_agrees(tmp_path: Path, kind: str) -> None:
+    rng = np.random.default_rng(11)
+    n = 2000
+    part = _part("day2", n, 12)
+    db = create_database(tmp_path / "db", part, ENC, ORIGIN,
+                         index=index_spec(DatabaseConfig(), kind))
+    assert db.index_kind == kind
+    db = load_database(tmp_path / "db")
+    q = part.descriptors[:200] + 0.02 * rng.standard_normal((200, 64)).astype(np.float32)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    ann = search(db, q, 5)
+    exact = search(db, q, 5, exact=True)
+    np.testing.assert_array_equal(exact.indices[:, 0], np.arange(200))
+    assert (ann.indices[:, 0] == exact.indices[:, 0]).mean() >= 0.99
+    db = write_index(tmp_path / "db", None)
+    assert db.index_kind == "flat" and db.ann is None and verify_database(db.path).warnings == []
+
+
+def test_db_refuses_non_database_and_future_version(tmp_path: Path) -> None:
+    with pytest.raises(DatabaseError, match=r"no manifest\.json"):
+        load_database(tmp_path)
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "keep.txt").write_text("user file")
+    with pytest.raises(DatabaseError, match="not an lc2 database"):
+        create_database(tmp_path / "x", _part("a", 3, 0), ENC, ORIGIN, overwrite=True)
+    assert (tmp_path / "x" / "keep.txt").exists()
+    create_database(tmp_path / "db", _part("a", 3, 0), ENC, ORIGIN)
+    with pytest.raises(DatabaseError, match="already exists"):
+        create_database(tmp_path / "db", _part("a", 3, 0), ENC, ORIGIN)
+    man = json.loads((tmp_path / "db" / "manifest.json").read_text())
+    man["version"] = 99
+    (tmp_path / "db" / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(DatabaseError, match="newer"):
+        load_database(tmp_path / "db")
+
+
+def test_db_rejects_unnormalised_descriptors() -> None:
+    part = _part("a", 3, 0)
+    with pytest.raises(DatabaseError, match="L2-normalised"):
+        PartData("a", "t", part.descriptors * 2, part.geotags, part.names)
+
+
+def test_db_second_writer_refused(tmp_path: Path) -> None:
+    import fcntl
+    import os
+
+    path = tmp_path / "db"
+    create_database(path, _part("day1", 5, 0), ENC, ORIGIN)
+    fd = os.open(path / ".lc2-writer.lock", os.O_RDWR | os.O_CREAT)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # another writer holds the database
+        with pytest.raises(DatabaseError, match="being written by another process"):
+            append_database(path, _part("day2", 5, 1), ENC)
+        assert len(load_database(path)) == 5  # readers are not blocked
+    finally:
+        os.close(fd)
+    assert len(append_database(path, _part("day2", 5, 1), ENC)) == 10

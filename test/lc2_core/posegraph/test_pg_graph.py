@@ -1,0 +1,94 @@
+"""Batch graph: one true and one false loop on a drifting square, every method."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lc2_core.config import PoseGraphConfig
+from lc2_core.evaluation.trajectory_metrics import ate_rmse
+from lc2_core.posegraph import (
+    GeotagLoop,
+    LoopCandidate,
+    PoseGraphError,
+    UnknownKeyframeError,
+    build_geotag_graph,
+    candidates_to_loops,
+    gate_candidates,
+    solve,
+)
+
+# The paper's covariances (odometry 1e-2, loop 1e4), and a stiffer odometry with tighter
+# loops; both with the start pose known (tight anchor).
+CONFIGS = {
+    "paper": PoseGraphConfig(anchor_sigma_m=0.01, anchor_rot_sigma=0.001),
+    "tight": PoseGraphConfig(odom_sigma=0.01, loop_sigma=1.0, loop_inlier_radius_m=5.0,
+                             anchor_sigma_m=0.01, anchor_rot_sigma=0.001),
+}
+
+
+def _loops(gt: np.ndarray) -> list[GeotagLoop]:
+    n = len(gt)
+    true = GeotagLoop(n - 1, 0, gt[0, :3, 3].copy())          # back at the start
+    false = GeotagLoop(100, 1, gt[100, :3, 3] + [0.0, 40.0, 0.0])  # 40 m off
+    return [true, false]
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_false_loop_rejected_with_reason_and_error_falls(drive, name):
+    gt, odom = drive(drift_deg=0.1)
+    cfg = CONFIGS[name]
+    lg = build_geotag_graph(odom, _loops(gt), cfg, initial_map_odom=np.eye(4))
+    res = solve(lg, cfg, "information")
+    true, false = res.decisions
+    assert true.accepted and true.reason == "accepted"
+    assert not false.accepted and false.reason == "low_information"
+    c2 = (cfg.loop_inlier_radius_m / cfg.loop_sigma) ** 2
+    assert true.d2 <= c2 < false.d2
+    assert false.info_norm < false.tau <= true.info_norm
+    assert false.residual > 30.0  # the false loop keeps its 40 m offset
+    assert ate_rmse(res.poses, gt, align=False) < 0.85 * ate_rmse(odom, gt, align=False)
+    # Without rejection the false loop pulls the trajectory off.
+    plain = solve(lg, cfg, "none")
+    assert plain.accepted.all()
+    assert np.abs(plain.poses[100, :3, 3] - res.poses[100, :3, 3]).max() > 0.2
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_gnc_and_pcm_agree(drive, name):
+    gt, odom = drive(drift_deg=0.1)
+    cfg = CONFIGS[name]
+    lg = build_geotag_graph(odom, _loops(gt), cfg, initial_map_odom=np.eye(4))
+    gnc, pcm = solve(lg, cfg, "gnc"), solve(lg, cfg, "pcm")
+    assert gnc.accepted.tolist() == pcm.accepted.tolist() == [True, False]
+    assert [d.reason for d in gnc.decisions] == ["accepted", "gnc_outlier"]
+    assert [d.reason for d in pcm.decisions] == ["accepted", "pcm_inconsistent"]
+    np.testing.assert_allclose(gnc.poses[:, :3, 3], pcm.poses[:, :3, 3], atol=0.05)
+
+
+def test_unknown_keyframe_stamp_is_refused(square):
+    stamps, gt, _ = square
+    good = LoopCandidate(stamps[10], -1, 3, 1.0, 2.0, 0.0)
+    bad = LoopCandidate(stamps[-1] + 7.0, -1, 4, 1.0, 2.0, 0.0)
+    assert candidates_to_loops([good], stamps)[0].keyframe == 10
+    with pytest.raises(UnknownKeyframeError, match="no keyframe within") as info:
+        candidates_to_loops([good, bad], stamps)
+    assert info.value.stamp == bad.query_stamp
+    wrong_index = LoopCandidate(stamps[10], 11, 3, 1.0, 2.0, 0.0)
+    with pytest.raises(UnknownKeyframeError):
+        candidates_to_loops([wrong_index], stamps)
+    with pytest.raises(UnknownKeyframeError):
+        build_geotag_graph(gt, [GeotagLoop(len(gt), 0, np.zeros(3))], PoseGraphConfig())
+
+
+def test_gates_and_bad_input():
+    cfg = PoseGraphConfig(max_descriptor_distance=0.8, loop_top_k=1)
+    cands = [LoopCandidate(1.0, -1, 0, 0, 0, 0, distance=0.5),
+             LoopCandidate(1.0, -1, 1, 0, 0, 0, distance=0.5, rank=1),
+             LoopCandidate(2.0, -1, 2, 0, 0, 0, distance=0.9),
+             LoopCandidate(3.0, -1, 3, 0, 0, 0)]  # no distance: not gated
+    assert gate_candidates(cands, cfg) == [None, "rank", "descriptor_gate", None]
+    with pytest.raises(PoseGraphError):
+        solve(build_geotag_graph(np.eye(4)[None], [], cfg), cfg, "magic")
+    with pytest.raises(PoseGraphError):
+        build_geotag_graph(np.full((3, 4, 4), np.nan), [], cfg)

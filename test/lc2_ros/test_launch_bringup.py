@@ -1,0 +1,140 @@
+"""lc2 launch: both modes come up, stop cleanly on SIGINT / SIGTERM, leave no process."""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from lc2_core.config import Config, render_yaml
+from lc2_core.errors import ConfigError
+from lc2_ros.launcher import NODES, ros_arguments
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _params_file(tmp_path: Path, model: Path, db: Path, **nodes: Any) -> Path:
+    cfg = Config()
+    cfg = dataclasses.replace(
+        cfg, model=dataclasses.replace(cfg.model, weights=str(model), inference="eager"),
+        database=dataclasses.replace(cfg.database, path=str(db)),
+        nodes=dataclasses.replace(cfg.nodes, **nodes))
+    path = tmp_path / "params.yaml"
+    path.write_text(render_yaml(cfg))
+    return path
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _launch(params: Path, *extra: str) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "lc2_core.cli.main", "launch",
+                             "--params-file", str(params), *extra], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_nodes(ros: Any, proc: subprocess.Popen[str], names: set[str], timeout: float) -> None:
+    ok = ros.spin_until(lambda: names <= set(ros.tester.get_node_names())
+                        or proc.poll() is not None, timeout)
+    if not ok or proc.poll() is not None:
+        proc.kill()
+        pytest.fail(f"nodes did not come up: {proc.communicate()[0][-3000:]}")
+
+
+@pytest.mark.parametrize(("mode", "sig"), [("processes", signal.SIGINT),
+                                           ("one_process", signal.SIGTERM)])
+def test_launch_comes_up_and_stops_cleanly(ros: Any, tmp_path: Path, tiny_model_dir: Path,
+                                           tiny_database: Path, mode: str, sig: int) -> None:
+    params = _params_file(tmp_path, tiny_model_dir, tiny_database)
+    extra = ["--processes"] if mode == "processes" else []
+    proc = _launch(params, *extra, "--remap", "points:=lidar/points")
+    try:
+        _wait_nodes(ros, proc, set(NODES), 60.0)
+        children = _children(proc.pid)
+        assert len(children) == (4 if mode == "processes" else 0)
+        # the remap reached the nodes: the range-image node listens on lidar/points
+        for topic in ("lc2/range_image", "lc2/descriptor", "lc2/loop_candidates",
+                      "lc2/odom_corrected"):  # publishers exist once a node is fully up
+            assert ros.spin_until(lambda t=topic: ros.tester.count_publishers(t) >= 1), topic
+        assert ros.spin_until(lambda: ros.tester.count_subscribers("lidar/points") >= 1)
+        t0 = time.monotonic()
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=15)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out[-3000:]
+    assert took < 8.0, f"stopping took {took:.1f} s"
+    end = time.monotonic() + 3.0
+    while time.monotonic() < end and any(_alive(p) for p in children):
+        time.sleep(0.05)
+    assert not [p for p in children if _alive(p)], "node processes left behind"
+
+
+def test_launch_with_a_bad_parameter_fails_with_one_line(tmp_path: Path, tiny_model_dir: Path,
+                                                         tiny_database: Path) -> None:
+    params = _params_file(tmp_path, tiny_model_dir, tiny_database)
+    params.write_text(params.read_text().replace("qos_depth: 10", "qos_depth: -3"))
+    proc = _launch(params)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 1
+    assert "nodes.qos_depth: -3 is out of range (must be >= 1)" in out
+    assert "Traceback" not in out
+
+
+def test_ros_arguments_validate() -> None:
+    args = ros_arguments(None, ["points:=/os/points"], ["-p", "use_sim_time:=true"])
+    assert args[:2] == ["--ros-args", "--params-file"]
+    assert args[3:] == ["-r", "points:=/os/points", "-p", "use_sim_time:=true"]
+    with pytest.raises(ConfigError, match="from:=to"):
+        ros_arguments(None, ["points"])
+    with pytest.raises(ConfigError, match="does not exist"):
+        ros_arguments("/nonexistent.yaml")
+
+
+def test_launch_file_starts_the_same_nodes() -> None:
+    tree = ast.parse((ROOT / "launch" / "lc2.launch.py").read_text())
+    nodes = next(n.value for n in tree.body if isinstance(n, ast.Assign)
+                 and getattr(n.targets[0], "id", "") == "NODES")
+    assert tuple(ast.literal_eval(nodes)) == tuple(NODES)
+    setup = (ROOT / "setup.py").read_text()
+    for name in NODES:
+        assert f'"{name}": "lc2_ros.{name}:main"' in setup
+    assert os.path.isfile(ROOT / "config" / "lc2.yaml")
+
+
+def test_node_main_with_a_bad_parameter_exits_1_with_one_line() -> None:
+    proc = subprocess.run([sys.executable, "-m", "lc2_ros.range_image_node", "--ros-args",
+                           "-p", "keyframe.distance_m:=-1.0"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 1
+    lines = [ln for ln in (proc.stdout + proc.stderr).splitlines() if ln.strip()]
+    assert len(lines) == 1, lines
+    assert "keyframe.distance_m: -1.0 is out of range (must be >= 0.0)" in lines[0]

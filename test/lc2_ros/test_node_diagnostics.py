@@ -1,0 +1,72 @@
+"""/diagnostics content and the per-kind log rate limit."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import PointCloud2
+
+from lc2_ros.conversions import make_header
+from lc2_ros.diagnostics import Throttle
+from lc2_ros.range_image_node import RangeImageNode
+
+
+def test_throttle_once_per_kind_per_period() -> None:
+    now = [0.0]
+    th = Throttle(10.0, clock=lambda: now[0])
+    assert th.check("a") == 0
+    assert th.check("a") is None and th.check("a") is None
+    assert th.check("b") == 0  # another kind is not held back
+    now[0] = 10.5
+    assert th.check("a") == 2  # the next line reports what was suppressed
+    assert th.check("a") is None
+
+
+def test_status_carries_rates_drops_latency_and_level(ros: Any) -> None:
+    node = ros.add(RangeImageNode(context=ros.context, parameter_overrides=[
+        Parameter("nodes.points_sensor_qos", value=False),
+        Parameter("nodes.diagnostics_period_s", value=0.2)]))
+    got = ros.collect(DiagnosticArray, "/diagnostics")
+    pc = ros.publisher(PointCloud2, "points")
+    empty = PointCloud2(header=make_header(0, "l"), height=1, width=0, point_step=12)
+    for _ in range(4):
+        pc.publish(empty)
+    assert ros.spin_until(lambda: node.diag.snapshot()["drops"].get("empty_cloud") == 4)
+
+    def warn_status() -> dict[str, str] | None:
+        for arr in got:
+            for st in arr.status:
+                if st.name == "lc2/range_image_node" and st.level == DiagnosticStatus.WARN:
+                    return {kv.key: kv.value for kv in st.values}
+        return None
+
+    assert ros.spin_until(lambda: warn_status() is not None, timeout=5.0)
+    values = warn_status()
+    assert values["drop.empty_cloud"] == "4"
+    assert values["in.points.total"] == "4"
+    assert float(values["in.points.hz"]) > 0
+    assert "latency_ms.p95" in values
+    assert values["last_error"].startswith("empty_cloud")
+    # a quiet period turns the status back to OK
+    got.clear()
+    assert ros.spin_until(lambda: any(st.level == DiagnosticStatus.OK for a in got
+                                      for st in a.status), timeout=5.0)
+
+
+def test_use_sim_time_follows_a_replayed_clock(ros: Any) -> None:
+    from builtin_interfaces.msg import Time
+    from rosgraph_msgs.msg import Clock
+
+    ros.add(RangeImageNode(context=ros.context, parameter_overrides=[
+        Parameter("use_sim_time", value=True),
+        Parameter("nodes.diagnostics_period_s", value=0.1)]))
+    got = ros.collect(DiagnosticArray, "/diagnostics")
+    clock = ros.publisher(Clock, "/clock")
+    for k in range(1, 60):  # timers run on the replayed clock: advance it 0.05 s per step
+        clock.publish(Clock(clock=Time(sec=500 + k // 20, nanosec=(k % 20) * 50_000_000)))
+        if ros.spin_until(lambda: bool(got), timeout=0.05):
+            break
+    assert got, "no diagnostics on sim time"
+    assert got[0].header.stamp.sec >= 500

@@ -1,0 +1,172 @@
+"""encoder_node and retrieval_node against a live graph, with a real (tiny) model and DB."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Image, PointCloud2
+
+from lc2_core.config import Config, ModelConfig
+from lc2_core.database import DatabaseError
+from lc2_core.errors import Lc2Error
+from lc2_core.msgs import cloud_to_array, image_to_array
+from lc2_core.pipeline import EncoderStage, RetrievalStage
+from lc2_ros.conversions import array_to_image, make_header
+from lc2_ros.encoder_node import EncoderNode
+from lc2_ros.retrieval_node import RetrievalNode
+
+S = 1_000_000_000
+
+
+def _range_image(seed: int = 0, shape: tuple[int, int] = (64, 1024)) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = rng.uniform(2.0, 40.0, shape).astype(np.float32)
+    img[rng.random(shape) < 0.2] = 0.0
+    return img
+
+
+def _params(model: Path, db: Path | None = None, **over: Any) -> list[Parameter]:
+    vals = {"model.weights": str(model), "model.inference": "eager",
+            "nodes.log_throttle_s": 60.0, **over}
+    if db is not None:
+        vals["database.path"] = str(db)
+    return [Parameter(k, value=v) for k, v in vals.items()]
+
+
+def _cfg(model: Path, db: Path | None = None) -> Config:
+    cfg = Config()
+    return dataclasses.replace(
+        cfg, model=dataclasses.replace(cfg.model, weights=str(model), inference="eager"),
+        database=dataclasses.replace(cfg.database, path=str(db or "")))
+
+
+def test_encoder_node_descriptors_equal_the_core(ros: Any, tiny_model_dir: Path) -> None:
+    ros.add(EncoderNode(context=ros.context, parameter_overrides=_params(tiny_model_dir)))
+    out = ros.collect(Image, "lc2/descriptor")
+    pub = ros.publisher(Image, "lc2/range_image")
+    img = _range_image()
+    pub.publish(array_to_image(img, make_header(7 * S + 5, "os_lidar"), "32FC1"))
+    assert ros.spin_until(lambda: len(out) == 1)
+    msg = out[0]
+    assert (msg.encoding, msg.height, msg.width) == ("32FC1", 1, 64)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (7, 5)
+    assert msg.header.frame_id == "os_lidar"
+    ref = EncoderStage(_cfg(tiny_model_dir)).encode_range(img)
+    np.testing.assert_allclose(image_to_array(msg)[0], ref, atol=1e-6)
+    assert float(np.linalg.norm(ref)) == pytest.approx(1.0, abs=1e-5)
+
+
+@pytest.mark.parametrize(("case", "reason"), [("mono8", "wrong_encoding"),
+                                              ("size", "wrong_image_size"),
+                                              ("short_data", "malformed_image")])
+def test_encoder_node_drops_bad_images(ros: Any, tiny_model_dir: Path, case: str,
+                                       reason: str) -> None:
+    node = ros.add(EncoderNode(context=ros.context, parameter_overrides=_params(tiny_model_dir)))
+    out = ros.collect(Image, "lc2/descriptor")
+    pub = ros.publisher(Image, "lc2/range_image")
+    header = make_header(S, "os_lidar")
+    if case == "mono8":
+        bad = array_to_image(np.zeros((64, 1024), np.uint8), header)
+    elif case == "size":
+        bad = array_to_image(_range_image(shape=(32, 512)), header, "32FC1")
+    else:
+        bad = array_to_image(_range_image(), header, "32FC1")
+        bad.data = bytes(bad.data)[:-4]
+    pub.publish(bad)
+    pub.publish(bad)
+    assert ros.spin_until(lambda: node.diag.snapshot()["drops"].get(reason) == 2)
+    pub.publish(array_to_image(_range_image(), header, "32FC1"))
+    assert ros.spin_until(lambda: len(out) == 1)
+
+
+def test_encoder_node_camera_queries(ros: Any, tiny_model_dir: Path) -> None:
+    ros.add(EncoderNode(context=ros.context, parameter_overrides=_params(
+        tiny_model_dir, **{"nodes.camera_queries": True})))
+    out = ros.collect(Image, "lc2/descriptor")
+    pub = ros.publisher(Image, "camera/disparity")
+    disp = np.random.default_rng(1).uniform(0.05, 1.0, (48, 64)).astype(np.float32)
+    pub.publish(array_to_image(disp, make_header(S, "camera"), "32FC1"))
+    assert ros.spin_until(lambda: len(out) == 1)
+    ref = EncoderStage(_cfg(tiny_model_dir)).encode_disparity(disp)
+    np.testing.assert_allclose(image_to_array(out[0])[0], ref, atol=1e-6)
+
+
+def test_encoder_node_missing_model_is_one_clear_error(rclpy_context: Any,
+                                                       tmp_path: Path) -> None:
+    with pytest.raises(Lc2Error, match=f"model directory {tmp_path / 'nope'} does not exist"):
+        EncoderNode(context=rclpy_context, parameter_overrides=_params(tmp_path / "nope"))
+
+
+def test_retrieval_node_candidates_table(ros: Any, tiny_model_dir: Path,
+                                         tiny_database: Path) -> None:
+    node = ros.add(RetrievalNode(context=ros.context, parameter_overrides=_params(
+        tiny_model_dir, tiny_database, **{"retrieval.top_k": 3})))
+    out = ros.collect(PointCloud2, "lc2/loop_candidates")
+    pub = ros.publisher(Image, "lc2/descriptor")
+    db = node.stage.db
+    query = db.descriptors[17] + 0.01 * db.descriptors[3]
+    query = (query / np.linalg.norm(query)).astype(np.float32)
+    pub.publish(array_to_image(query.reshape(1, -1), make_header(9 * S, "os_lidar"), "32FC1"))
+    assert ros.spin_until(lambda: len(out) == 1)
+    msg = out[0]
+    assert msg.header.frame_id == "map" and msg.header.stamp.sec == 9
+    table = cloud_to_array(msg)
+    assert [f.name for f in msg.fields] == ["x", "y", "z", "yaw", "distance", "db_index",
+                                            "rank"]
+    assert table.shape == (3,)
+    assert table["db_index"][0] == 17 and list(table["rank"]) == [0, 1, 2]
+    assert table["x"][0] == pytest.approx(34.0) and table["y"][0] == pytest.approx(1.0)
+    ref = RetrievalStage(dataclasses.replace(
+        _cfg(tiny_model_dir, tiny_database),
+        retrieval=dataclasses.replace(Config().retrieval, top_k=3))).query(query)
+    assert list(table["db_index"]) == [c.db_index for c in ref]
+    np.testing.assert_allclose(table["distance"], [c.distance for c in ref], rtol=1e-6)
+
+
+def test_retrieval_node_drops_wrong_descriptors_and_keeps_serving(
+        ros: Any, tiny_model_dir: Path, tiny_database: Path) -> None:
+    node = ros.add(RetrievalNode(context=ros.context, parameter_overrides=_params(
+        tiny_model_dir, tiny_database)))
+    out = ros.collect(PointCloud2, "lc2/loop_candidates")
+    pub = ros.publisher(Image, "lc2/descriptor")
+    header = make_header(S, "os_lidar")
+    pub.publish(array_to_image(np.ones((1, 63), np.float32), header, "32FC1"))
+    pub.publish(array_to_image(np.full((1, 64), np.nan, np.float32), header, "32FC1"))
+    pub.publish(array_to_image(np.ones((1, 64), np.float64), header, "64FC1"))
+    assert ros.spin_until(lambda: sum(node.diag.snapshot()["drops"].values()) == 3)
+    assert node.diag.snapshot()["drops"] == {"wrong_descriptor_dim": 1, "bad_descriptor": 1,
+                                             "wrong_encoding": 1}
+    # a database path that does not exist, set at run time: refused, the old one stays
+    res = node.set_parameters([Parameter("database.path", value="/nonexistent/db")])[0]
+    assert not res.successful and "/nonexistent/db" in res.reason
+    assert node.diag.snapshot()["drops"]["bad_parameter"] == 1
+    res = node.set_parameters([Parameter("retrieval.top_k", value=2)])[0]
+    assert res.successful
+    good = node.stage.db.descriptors[5]
+    pub.publish(array_to_image(good.reshape(1, -1), header, "32FC1"))
+    assert ros.spin_until(lambda: len(out) == 1)
+    assert list(cloud_to_array(out[0])["db_index"][:1]) == [5] and out[0].width == 2
+
+
+def test_retrieval_node_missing_database_is_one_clear_error(
+        rclpy_context: Any, tiny_model_dir: Path, tmp_path: Path) -> None:
+    with pytest.raises(DatabaseError, match=str(tmp_path / "missing")):
+        RetrievalNode(context=rclpy_context,
+                      parameter_overrides=_params(tiny_model_dir, tmp_path / "missing"))
+    with pytest.raises(DatabaseError, match=r"database\.path is not set"):
+        RetrievalNode(context=rclpy_context, parameter_overrides=_params(tiny_model_dir))
+
+
+def test_retrieval_refuses_database_of_another_encoder(
+        rclpy_context: Any, tiny_database: Path, tmp_path: Path) -> None:
+    from lc2_core.model import build_model, save_model
+
+    other = save_model(build_model(ModelConfig(clusters=8, pca_dim=64, seed=99)),
+                       tmp_path / "other")
+    with pytest.raises(DatabaseError, match="built with encoder"):
+        RetrievalNode(context=rclpy_context, parameter_overrides=_params(other, tiny_database))

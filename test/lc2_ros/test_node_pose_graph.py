@@ -1,0 +1,189 @@
+"""pose_graph_node against a live graph: correction, covariance, bad input, save / resume."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
+from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
+
+from lc2_core.geometry import yaw_matrix
+from lc2_ros.conversions import (
+    array_to_cloud,
+    make_header,
+    matrix_to_odometry,
+    odometry_to_matrix,
+    stamp_to_ns,
+)
+from lc2_ros.pose_graph_node import PoseGraphNode
+from lc2_ros.retrieval_node import CANDIDATE_DTYPE
+
+S = 1_000_000_000
+T0 = 100 * S
+
+
+def _trajectories(n: int = 160) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Ground truth on a gentle curve; odometry with 2 % scale and 0.002 rad/step yaw drift."""
+    gt, od = [], []
+    yg = yo = 0.0
+    pg, po = np.zeros(2), np.zeros(2)
+    for i in range(n):
+        w = 0.01 * np.sin(i / 40)
+        yg, yo = yg + w, yo + w + 0.002
+        pg = pg + 0.5 * np.array([np.cos(yg), np.sin(yg)])
+        po = po + 0.51 * np.array([np.cos(yo), np.sin(yo)])
+        gt.append(yaw_matrix(yg, (pg[0], pg[1], 0.0)))
+        od.append(yaw_matrix(yo, (po[0], po[1], 0.0)))
+    return gt, od
+
+
+def _table(stamp: int, rows: list[tuple[float, float, int]]) -> PointCloud2:
+    table = np.zeros(len(rows), CANDIDATE_DTYPE)
+    for r, (x, y, db) in enumerate(rows):
+        table[r] = (x, y, 0.0, np.nan, 0.3, db, r)
+    return array_to_cloud(table, make_header(stamp, "map"))
+
+
+def _start(ros: Any, **over: Any) -> PoseGraphNode:
+    params = {"nodes.log_throttle_s": 60.0, "nodes.path_period_s": 0.01, **over}
+    return ros.add(PoseGraphNode(context=ros.context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in params.items()]))
+
+
+def _drive(ros: Any, node: PoseGraphNode, od_pub: Any, cand_pub: Any, gt: list[np.ndarray],
+           od: list[np.ndarray], loops_every: int = 10, start: int = 0) -> None:
+    rng = np.random.default_rng(0)
+    for i in range(start, len(od)):
+        stamp = T0 + i * S // 10
+        od_pub.publish(matrix_to_odometry(od[i], make_header(stamp, "odom"), "base_link"))
+        want = i + 1 - start
+        assert ros.spin_until(lambda w=want: node.diag.snapshot()["inputs"].get("odom", 0) >= w)
+        if i % loops_every == 0:
+            g = gt[i][:3, 3] + rng.normal(0, 1.0, 3) * [1, 1, 0]
+            cand_pub.publish(_table(stamp, [(g[0], g[1], i)]))
+            n = node.diag.snapshot()["inputs"].get("lc2/loop_candidates", 0)
+            assert ros.spin_until(lambda n=n: node.diag.snapshot()["inputs"].get(
+                "lc2/loop_candidates", 0) > n)
+
+
+def test_loops_correct_the_drift(ros: Any) -> None:
+    node = _start(ros)
+    corrected = ros.collect(Odometry, "lc2/odom_corrected", 200)
+    poses = ros.collect(PoseWithCovarianceStamped, "lc2/global_pose", 200)
+    tfs = ros.collect(TransformStamped, "lc2/map_to_odom", 200)
+    paths = ros.collect(PathMsg, "lc2/path", 200)
+    markers = ros.collect(MarkerArray, "lc2/loops", 200)
+    od_pub = ros.publisher(Odometry, "odom")
+    cand_pub = ros.publisher(PointCloud2, "lc2/loop_candidates")
+    gt, od = _trajectories()
+    _drive(ros, node, od_pub, cand_pub, gt, od)
+    assert ros.spin_until(lambda: len(corrected) == len(od))
+    assert node.diag.snapshot()["drops"] == {}
+    by_stamp = {stamp_to_ns(m.header.stamp): odometry_to_matrix(m) for m in corrected}
+    assert {m.header.frame_id for m in corrected} == {"map"}
+    idx = np.arange(len(od))
+    c = np.stack([by_stamp[T0 + i * S // 10][:3, 3] for i in idx])
+    g = np.stack([p[:3, 3] for p in gt])
+    o = np.stack([p[:3, 3] for p in od])
+    ate_odom = float(np.sqrt(np.mean(np.sum((o - g) ** 2, 1))))
+    ate_corr = float(np.sqrt(np.mean(np.sum((c - g) ** 2, 1))))
+    assert ate_odom > 4.0
+    assert ate_corr < 0.5 * ate_odom, (ate_corr, ate_odom)
+    # global pose covariance from the marginals: positive definite, not a constant
+    covs = [np.asarray(p.pose.covariance).reshape(6, 6) for p in poses]
+    assert all(np.all(np.linalg.eigvalsh(cv) > 0) for cv in covs[-5:])
+    assert len({round(cv[0, 0], 9) for cv in covs}) > 3
+    # map -> odom is no longer the identity, and the corrected odometry is T_map_odom @ odom
+    tf = tfs[-1]
+    assert (tf.header.frame_id, tf.child_frame_id) == ("map", "odom")
+    assert np.linalg.norm([tf.transform.translation.x, tf.transform.translation.y]) > 1.0
+    assert len(paths[-1].poses) == len(node.stage.graph)
+    status = {tuple(round(v, 2) for v in (m.color.r, m.color.g)) for m in markers[-1].markers}
+    assert (0.1, 0.9) in status  # accepted loops are green
+
+
+def test_candidates_without_keyframe_and_bad_tables_are_dropped(ros: Any) -> None:
+    node = _start(ros, **{"keyframe.stamp_tolerance_s": 0.01})
+    od_pub = ros.publisher(Odometry, "odom")
+    cand_pub = ros.publisher(PointCloud2, "lc2/loop_candidates")
+    for i in range(4):
+        od_pub.publish(matrix_to_odometry(yaw_matrix(0.0, (0.6 * i, 0, 0)),
+                                          make_header(T0 + i * S // 10, "odom"), "base_link"))
+    assert ros.spin_until(lambda: node.diag.snapshot()["inputs"].get("odom", 0) == 4)
+    assert len(node.stage.graph) == 2  # x = 0, 1.2
+    # before the first odometry sample: no keyframe can match
+    cand_pub.publish(_table(T0 - 5 * S, [(0.0, 0.0, 1)]))
+    # an odometry sample between keyframes, older than the newest one: cannot be inserted
+    cand_pub.publish(_table(T0 + S // 10, [(0.0, 0.0, 1)]))
+    bad = np.zeros(1, np.dtype([("a", "<f4")]))
+    cand_pub.publish(array_to_cloud(bad, make_header(T0, "map")))
+    nan = _table(T0, [(np.nan, 0.0, 1)])
+    cand_pub.publish(nan)
+    assert ros.spin_until(lambda: sum(node.diag.snapshot()["drops"].values()) == 4)
+    assert node.diag.snapshot()["drops"] == {"no_keyframe": 2, "malformed_candidates": 1,
+                                             "bad_candidate": 1}
+    # a stamp between keyframes but after the newest one becomes a keyframe itself
+    cand_pub.publish(_table(T0 + 3 * S // 10, [(1.8, 0.0, 2)]))
+    assert ros.spin_until(lambda: len(node.stage.graph.loops) == 1)
+    assert len(node.stage.graph) == 3
+    # a candidate ahead of the odometry waits for it
+    cand_pub.publish(_table(T0 + 5 * S // 10, [(3.0, 0.0, 3)]))
+    assert ros.spin_until(lambda: node.diag.snapshot()["inputs"]["lc2/loop_candidates"] == 6)
+    assert len(node.stage.graph.loops) == 1
+    od_pub.publish(matrix_to_odometry(yaw_matrix(0.0, (3.0, 0, 0)),
+                                      make_header(T0 + 5 * S // 10, "odom"), "base_link"))
+    assert ros.spin_until(lambda: len(node.stage.graph.loops) == 2)
+
+
+def test_save_service_and_resume(ros: Any, tmp_path: Path) -> None:
+    path = tmp_path / "graph.npz"
+    node = _start(ros, **{"nodes.graph_path": str(path)})
+    od_pub = ros.publisher(Odometry, "odom")
+    cand_pub = ros.publisher(PointCloud2, "lc2/loop_candidates")
+    gt, od = _trajectories(80)
+    _drive(ros, node, od_pub, cand_pub, gt, od)
+    client = ros.tester.create_client(Trigger, "lc2/save_graph")
+    assert client.wait_for_service(timeout_sec=5.0)
+    future = client.call_async(Trigger.Request())
+    assert ros.spin_until(future.done)
+    assert future.result().success and path.is_file(), future.result().message
+    accepted = sum(r.status == 1 for r in node.stage.graph.loops)
+    assert accepted >= 3
+    before = node.stage.corrected_keyframes()
+    m2o = node.stage.map_to_odom.copy()
+    ros.executor.remove_node(node)
+    ros.nodes.remove(node)
+    node.destroy_node()
+    # a restarted node resumes with the same keyframes and accepted loops
+    again = _start(ros, **{"nodes.graph_path": str(path)})
+    assert len(again.stage.graph) == len(before)
+    assert sum(r.status == 1 for r in again.stage.graph.loops) == accepted
+    np.testing.assert_allclose(again.stage.corrected_keyframes()[:, :3, 3], before[:, :3, 3],
+                               atol=0.5)
+    np.testing.assert_allclose(again.stage.map_to_odom[:3, 3], m2o[:3, 3], atol=0.5)
+    # odometry from before the saved graph's end is refused; later odometry continues it
+    od_pub2 = ros.publisher(Odometry, "odom", subscribers=1)
+    od_pub2.publish(matrix_to_odometry(od[10], make_header(T0 + S, "odom"), "base_link"))
+    assert ros.spin_until(lambda: again.diag.snapshot()["drops"].get("stamp_backwards") == 1)
+    later = yaw_matrix(0.0, (od[-1][0, 3] + 2.0, od[-1][1, 3], 0.0))
+    od_pub2.publish(matrix_to_odometry(later, make_header(T0 + 9 * S, "odom"), "base_link"))
+    assert ros.spin_until(lambda: len(again.stage.graph) == len(before) + 1)
+
+
+def test_corrupt_graph_file_is_one_clear_error(rclpy_context: Any, tmp_path: Path) -> None:
+    import pytest
+
+    from lc2_core.posegraph.errors import GraphStateError
+
+    path = tmp_path / "graph.npz"
+    path.write_bytes(b"not a graph")
+    with pytest.raises(GraphStateError, match=str(path)):
+        PoseGraphNode(context=rclpy_context,
+                      parameter_overrides=[Parameter("nodes.graph_path", value=str(path))])
