@@ -11,6 +11,7 @@ and, warm-started from the online estimate, on all 10k.
 
 from __future__ import annotations
 
+import logging
 import time
 from typing import Any
 
@@ -29,6 +30,8 @@ from lc2_core.posegraph import (
 from lc2_core.posegraph.graph import keyframe_key
 
 __all__ = ["drive", "run"]
+
+log = logging.getLogger(__name__)
 
 
 def drive(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, list[LoopCandidate],
@@ -65,8 +68,8 @@ def _stats(ms: np.ndarray) -> dict[str, float]:
             "max_ms": float(ms.max())}
 
 
-def run(sizes: tuple[int, ...] = (1000, 5000, 10000)) -> dict[str, Any]:
-    """Online per-keyframe cost and batch solve time at each size."""
+def run(sizes: tuple[int, ...] = (1000, 5000, 10000), batch: bool = True) -> dict[str, Any]:
+    """Online per-keyframe cost and (``batch``) batch solve time at each size."""
     cfg = PoseGraphConfig()
     n = max(sizes)
     gt, odom, cands, truth = drive(n)
@@ -80,6 +83,9 @@ def run(sizes: tuple[int, ...] = (1000, 5000, 10000)) -> dict[str, Any]:
             og.add_loop(cands[ci])
             ci += 1
         per_kf[i] = (time.perf_counter() - t0) * 1e3
+        if (i + 1) % 1000 == 0:
+            log.info("online: %d keyframes, median %.2f ms over the last 1000", i + 1,
+                     float(np.median(per_kf[i - 999:i + 1])))
     out: dict[str, Any] = {"keyframes": n, "loops": len(cands),
                            "false_fraction": float(1 - truth.mean())}
     status = np.array([r.status == 1 for r in og.loops])
@@ -89,7 +95,9 @@ def run(sizes: tuple[int, ...] = (1000, 5000, 10000)) -> dict[str, Any]:
         window = per_kf[max(0, size - 500):size]
         out[f"online_update_{size}"] = _stats(window)
     estimate = og.poses()
-    for size in sizes:
+    out["online_ate_rmse_m"] = float(np.sqrt(np.mean(np.sum((estimate[:, :3, 3]
+                                                             - gt[:, :3, 3]) ** 2, 1))))
+    for size in sizes if batch else ():
         m = sum(1 for c in cands if c.query_index < size)
         loops = [GeotagLoop(c.query_index, c.db_index, c.xyz) for c in cands[:m]]
         lg = build_geotag_graph(odom[:size], loops, cfg)
@@ -100,6 +108,7 @@ def run(sizes: tuple[int, ...] = (1000, 5000, 10000)) -> dict[str, Any]:
         t0 = time.perf_counter()
         res = solve(lg, cfg, "information")
         acc = res.accepted
+        log.info("batch %d: %.1f s, %d rounds", size, res.seconds, res.rounds)
         out[f"batch_{size}"] = {
             "seconds": time.perf_counter() - t0, "rounds": res.rounds, "warm_start": warm,
             "precision": float((acc & truth[:m]).sum() / max(1, acc.sum())),

@@ -83,9 +83,10 @@
       anchor_rot_sigma: 3.0  # Rotation sigma (rad) of that prior. [> 0.0]
       pcm_drift: 0.05  # PCM: odometry drift allowed per metre travelled between two loops' keyframes. [>= 0.0]
       online_check_every: 10  # Online: rerun the rejection every this many keyframes (and whenever loops are pending). [>= 1]
-      online_min_loops: 3  # Online: loops held before the first (bootstrap) solve. [>= 1]
+      online_min_loops: 5  # Online: loops held before the first (bootstrap) solve; twice this many rejected in a row trigger a batch re-solve. [>= 1]
       online_max_checks: 10  # Online: most loops re-tested per scheduled run (bounds the cost per keyframe). [>= 0]
       isam_relinearize_skip: 10  # iSAM2 relinearisation interval (updates). [>= 1]
+      isam_relinearize_threshold: 0.1  # iSAM2 relinearises a variable whose update exceeds this (tangent-space norm). [> 0.0]
     nodes:  # ROS-only settings shared by the nodes: frames and QoS.
       map_frame: map  # Global frame (REP-105).
       odom_frame: odom  # Odometry frame (REP-105).
@@ -100,7 +101,7 @@
       pending_scans: 20  # Scans held while waiting for the odometry at their stamp. [>= 1, <= 1000]
       pending_candidates: 20  # Loop-candidate messages held while waiting for the odometry at their stamp. [>= 1, <= 10000]
       graph_path: ''  # Pose-graph file: reloaded at start when it exists, written by the lc2/save_graph service and at shutdown; '' = no persistence.
-      path_period_s: 1.0  # lc2/path (all corrected keyframes) is published at most this often, and after every loop update. [> 0.0]
+      path_period_s: 1.0  # lc2/path (all corrected keyframes) is published after every loop update and this often while keyframes are added. [> 0.0]
       camera_queries: false  # The encoder node also encodes camera/disparity images (camera queries).
       log_throttle_s: 10.0  # Each kind of problem is logged at most once per this period (with a count of the suppressed ones). [> 0.0]
     train:  # Two-phase encoder training (paper section III-C): GeM + contrastive, NetVLAD + triplet.
@@ -114,6 +115,7 @@
       phase1_epochs: 3  # Phase-1 (GeM, contrastive) epochs. [>= 0]
       phase1_places: 8  # Places per phase-1 batch (each with its neighbours). [>= 2]
       phase1_lr: 0.001  # Phase-1 Adam learning rate. [> 0.0]
+      phase1_lr_final: 1.0  # Phase-1 learning rate at the last step as a fraction of phase1_lr, reached by a per-step cosine decay; 1 = constant. [> 0.0, <= 1.0]
       phase2_epochs: 3  # Phase-2 (NetVLAD, triplet) epochs. [>= 0]
       phase2_batch: 8  # Triplets per phase-2 batch. [>= 1]
       phase2_lr: 0.0001  # Phase-2 Adam learning rate. [> 0.0]
@@ -131,7 +133,7 @@
       thresholds_m: [10.0, 25.0]  # Ground-truth distance thresholds, metres.
       max_n: 25  # Longest recall@N curve. [>= 1, <= 10000]
       batch_size: 32  # Images encoded per batch. [>= 1, <= 4096]
-      query_crops: 8  # FoV crops per LiDAR panorama (yaws 360/n apart from the camera's): a 3D view meets another view through its best crop; 1 = only the crop at the camera yaw. [>= 1, <= 64]
+      query_crops: 2  # FoV crops per LiDAR panorama (yaws 360/n apart from the camera's): a 3D view meets another view through its best crop. 2 = ahead and behind (a street is driven both ways); 1 = only the camera yaw. [>= 1, <= 64]
     bags:  # Bag tools: lc2 replay and lc2 record.
       replay_rate: 1.0  # Replay speed factor; 0 = as fast as possible. [>= 0.0]
       qos_depth: 100  # History depth of replay publishers; 0 = keep all. [>= 0, <= 1000000]

@@ -1,10 +1,15 @@
-# Training recipe of the shipped light model (lc2_core/models/lc2-light/):
-#   lc2 train --config config/train_light.yaml --data out/train_town_s1 --out lc2_core/models/lc2-light
-# Keys not given here keep their defaults (see config/lc2.yaml, sections model and train).
+# Training recipe of the shipped light model (lc2_core/models/lc2-light/), on a training
+# town of another seed than the default benchmark (see the README's model section):
+#   lc2 sim --out out/train_town_s1 --seed 1 --sessions day1,day2,day3,night,night2 --no-bags --no-png
+#   lc2 train --config config/train_light.yaml --data out/train_town_s1 --out out/lc2-light
+# pooling 'gem' stops after phase 1 (GeM + psi-contrastive): in the runs we could afford on
+# 2 shared cores, phase 2 (NetVLAD + triplets; pooling: netvlad) lowered the cross-modal
+# recall. Keys not given here keep their defaults (config/lc2.yaml, model and train).
 model:
   variant: light
   input_height: 32
   input_width: 128
+  pooling: gem
   clusters: 64
   pca_dim: 256
 train:

@@ -8,13 +8,12 @@ shipped ``config/lc2.yaml`` unless ``params_file:=...``). Arguments: ``params_fi
 
 from __future__ import annotations
 
+from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
 from launch_ros.actions import Node
 from launch_ros.descriptions import ParameterValue
 from launch_ros.substitutions import FindPackageShare
-
-from launch import LaunchDescription
 
 NODES = ("range_image_node", "encoder_node", "retrieval_node", "pose_graph_node")
 

@@ -225,11 +225,14 @@ class PoseGraphConfig:
                           "two loops' keyframes.", ge=0.0)
     online_check_every: int = _p(10, "Online: rerun the rejection every this many keyframes "
                                  "(and whenever loops are pending).", ge=1)
-    online_min_loops: int = _p(3, "Online: loops held before the first (bootstrap) solve.",
+    online_min_loops: int = _p(5, "Online: loops held before the first (bootstrap) solve; "
+                               "twice this many rejected in a row trigger a batch re-solve.",
                                ge=1)
     online_max_checks: int = _p(10, "Online: most loops re-tested per scheduled run (bounds "
                                 "the cost per keyframe).", ge=0)
     isam_relinearize_skip: int = _p(10, "iSAM2 relinearisation interval (updates).", ge=1)
+    isam_relinearize_threshold: float = _p(0.1, "iSAM2 relinearises a variable whose update "
+                                           "exceeds this (tangent-space norm).", gt=0.0)
 
 
 @dataclass(frozen=True)
@@ -255,8 +258,9 @@ class NodesConfig:
                                  "odometry at their stamp.", ge=1, le=10000)
     graph_path: str = _p("", "Pose-graph file: reloaded at start when it exists, written by the "
                          "lc2/save_graph service and at shutdown; '' = no persistence.")
-    path_period_s: float = _p(1.0, "lc2/path (all corrected keyframes) is published at most "
-                              "this often, and after every loop update.", gt=0.0)
+    path_period_s: float = _p(1.0, "lc2/path (all corrected keyframes) is published after "
+                              "every loop update and this often while keyframes are added.",
+                              gt=0.0)
     camera_queries: bool = _p(False, "The encoder node also encodes camera/disparity images "
                               "(camera queries).")
     log_throttle_s: float = _p(10.0, "Each kind of problem is logged at most once per this "
@@ -280,6 +284,9 @@ class TrainConfig:
     phase1_epochs: int = _p(3, "Phase-1 (GeM, contrastive) epochs.", ge=0)
     phase1_places: int = _p(8, "Places per phase-1 batch (each with its neighbours).", ge=2)
     phase1_lr: float = _p(1e-3, "Phase-1 Adam learning rate.", gt=0.0)
+    phase1_lr_final: float = _p(1.0, "Phase-1 learning rate at the last step as a fraction of "
+                                "phase1_lr, reached by a per-step cosine decay; 1 = constant.",
+                                gt=0.0, le=1.0)
     phase2_epochs: int = _p(3, "Phase-2 (NetVLAD, triplet) epochs.", ge=0)
     phase2_batch: int = _p(8, "Triplets per phase-2 batch.", ge=1)
     phase2_lr: float = _p(1e-4, "Phase-2 Adam learning rate.", gt=0.0)
@@ -303,9 +310,10 @@ class EvalConfig:
     thresholds_m: list[float] = _p([10.0, 25.0], "Ground-truth distance thresholds, metres.")
     max_n: int = _p(25, "Longest recall@N curve.", ge=1, le=10000)
     batch_size: int = _p(32, "Images encoded per batch.", ge=1, le=4096)
-    query_crops: int = _p(8, "FoV crops per LiDAR panorama (yaws 360/n apart from the camera's): "
-                          "a 3D view meets another view through its best crop; 1 = only the "
-                          "crop at the camera yaw.", ge=1, le=64)
+    query_crops: int = _p(2, "FoV crops per LiDAR panorama (yaws 360/n apart from the camera's): "
+                          "a 3D view meets another view through its best crop. 2 = ahead and "
+                          "behind (a street is driven both ways); 1 = only the camera yaw.",
+                          ge=1, le=64)
 
 
 @dataclass(frozen=True)

@@ -223,7 +223,9 @@ def live_params(cfg: Config, database: Path, graph: Path) -> Config:
     clouds), deep queues (1000: a node busy for a second, e.g. the pose graph's bootstrap,
     must not lose odometry) and room for 200 scans waiting for their odometry (a busy
     range-image node ran cloud callbacks seconds ahead of the odometry ones; with 5, and
-    even 50, query keyframes lost their scans)."""
+    even 50, query keyframes lost their scans). The replay gets the same file, with
+    ``bags.ack_timeout_s`` >= 10 s: with 1 s, the last two odometry samples of a busy run
+    were never delivered before the replay closed its publishers."""
     from lc2_core.config import config_from_dict, config_to_dict
 
     data = config_to_dict(cfg)
@@ -231,6 +233,7 @@ def live_params(cfg: Config, database: Path, graph: Path) -> Config:
     data["nodes"].update(graph_path=str(graph.resolve()), points_sensor_qos=False,
                          qos_depth=max(cfg.nodes.qos_depth, 1000),
                          pending_scans=max(cfg.nodes.pending_scans, 200))
+    data["bags"]["ack_timeout_s"] = max(cfg.bags.ack_timeout_s, 10.0)
     return config_from_dict(data)
 
 
@@ -271,6 +274,7 @@ def run_live(cfg: Config, bag: Path, database: Path, out: Path, *, rate: float,
     atomic_write_text(params, render_yaml(live_params(cfg, database, graph)))
     with Bag(bag) as b:
         n_odom, n_points = b.topics["/odom"].count, b.topics["/points"].count
+        bag_s = max(1.0, b.duration_ns * 1e-9)
     env = _env()
     procs: dict[str, _Proc] = {}
     diag_json = out / "diagnostics.json"
@@ -279,23 +283,22 @@ def run_live(cfg: Config, bag: Path, database: Path, out: Path, *, rate: float,
                                 env)
         procs["record"] = _Proc("record", _cli("record", "--topics", *topics, "--out",
                                                str(recording)), logs, env)
-        ready = _Proc("watch_ready", [sys.executable, "-m", "lc2_ros.watch", "ready",
-                                      "--subscribed", *topics[:2], "--timeout",
-                                      str(start_timeout_s)], logs, env)
+        ready = procs["ready"] = _Proc("watch_ready", [
+            sys.executable, "-m", "lc2_ros.watch", "ready", "--subscribed", *topics[:2],
+            "--timeout", str(start_timeout_s)], logs, env)
         if ready.wait(start_timeout_s + 30) != 0:
             raise OfflineError(f"the nodes did not come up within {start_timeout_s:g} s: "
                                f"{procs['launch'].tail()}")
         t0 = time.perf_counter()
-        replay = _Proc("replay", _cli("replay", str(bag), "--topics", "/points", "/odom",
-                                      "--rate", f"{rate:g}", "--wait-subscribers", "30",
-                                      "--no-progress"), logs, env)
-        b_duration = max(1.0, _bag_seconds(bag))
-        if replay.wait(b_duration / rate + 120) != 0:
+        replay = procs["replay"] = _Proc("replay", _cli(
+            "replay", str(bag), "--topics", "/points", "/odom", "--rate", f"{rate:g}",
+            "--wait-subscribers", "30", "--config", str(params), "--no-progress"), logs, env)
+        if replay.wait(bag_s / rate + 120) != 0:
             raise OfflineError(f"lc2 replay failed: {replay.tail()}")
         seconds = time.perf_counter() - t0
-        drain = _Proc("watch_drained", [sys.executable, "-m", "lc2_ros.watch", "drained",
-                                        "--timeout", str(drain_timeout_s), "--json",
-                                        str(diag_json)], logs, env)
+        drain = procs["drain"] = _Proc("watch_drained", [
+            sys.executable, "-m", "lc2_ros.watch", "drained", "--timeout",
+            str(drain_timeout_s), "--json", str(diag_json)], logs, env)
         if drain.wait(drain_timeout_s + 30) != 0:
             raise OfflineError(f"the nodes did not finish the replayed messages within "
                                f"{drain_timeout_s:g} s (see {logs})")
@@ -311,13 +314,6 @@ def run_live(cfg: Config, bag: Path, database: Path, out: Path, *, rate: float,
     diagnostics = json.loads(diag_json.read_text()) if diag_json.is_file() else {}
     return LiveResult(recording, graph, diagnostics, {"/points": n_points, "/odom": n_odom},
                       seconds, logs)
-
-
-def _bag_seconds(bag: Path) -> float:
-    from lc2_core.bagio import Bag
-
-    with Bag(bag) as b:
-        return b.duration_ns * 1e-9
 
 
 # ------------------------------------------------------------------------------ live -> run

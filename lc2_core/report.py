@@ -28,10 +28,11 @@ import numpy as np
 
 from lc2_core.config import Config
 from lc2_core.errors import OfflineError
+from lc2_core.evaluation.trajectory_metrics import position_errors
 from lc2_core.io import atomic_write_json
 from lc2_core.trajectory import Trajectory, read_tum
 
-__all__ = ["align_rigid", "associate", "ate", "evaluate_run", "format_report", "plot_run",
+__all__ = ["associate", "ate", "evaluate_run", "format_report", "plot_run",
            "read_loops"]
 
 
@@ -51,19 +52,6 @@ def associate(est: Trajectory, ref: Trajectory, max_dt_s: float = 0.02
     return np.nonzero(ok)[0], order[j[ok]]
 
 
-def align_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Least-squares rotation + translation (Horn / Umeyama without scale) of ``src``
-    points onto ``dst``; (4, 4)."""
-    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
-    u, _, vt = np.linalg.svd((dst - mu_d).T @ (src - mu_s))
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
-    rot = u @ d @ vt
-    out = np.eye(4)
-    out[:3, :3] = rot
-    out[:3, 3] = mu_d - rot @ mu_s
-    return out
-
-
 def ate(est: Trajectory, ref: Trajectory, align: bool = False,
         max_dt_s: float = 0.02) -> dict[str, Any] | None:
     """Absolute trajectory error of ``est`` against ``ref`` on matched stamps.
@@ -75,11 +63,7 @@ def ate(est: Trajectory, ref: Trajectory, align: bool = False,
     i, j = associate(est, ref, max_dt_s)
     if len(i) < 3:
         return None
-    p, q = est.positions[i], ref.positions[j]
-    if align:
-        t = align_rigid(p, q)
-        p = p @ t[:3, :3].T + t[:3, 3]
-    err = np.linalg.norm(p - q, axis=1)
+    err = position_errors(est.positions[i], ref.positions[j], align)
     return {"rmse": float(np.sqrt(np.mean(err ** 2))), "mean": float(err.mean()),
             "median": float(np.median(err)), "max": float(err.max()), "n": len(err)}
 
@@ -183,8 +167,13 @@ def format_report(rep: dict[str, Any]) -> str:
              + (" (rejected by reason: " + ", ".join(
                  f"{k} {v}" for k, v in sorted(rep["rejected_by_reason"].items())) + ")"
                 if rep["rejected_by_reason"] else "")]
-    if rep.get("inputs"):
-        lines.append("inputs: " + ", ".join(f"{k} {v}" for k, v in rep["inputs"].items()))
+    inp = rep.get("inputs") or {}
+    if inp:
+        lines.append(f"inputs: /points {inp.get('sent_points')} replayed, "
+                     f"{inp.get('received_points')} received by range_image_node; /odom "
+                     f"{inp.get('sent_odom')} replayed, {inp.get('received_odom_range_image')}"
+                     f" received by range_image_node, {inp.get('received_odom_pose_graph')} by "
+                     "pose_graph_node")
     lines.append("dropped inputs: " + (", ".join(f"{k} {v}" for k, v in sorted(
         rep["drops"].items())) if rep.get("drops") else "none"))
     if rep["ground_truth"]:
@@ -244,9 +233,11 @@ def plot_run(folder: str | Path, rep: dict[str, Any], title: str = "") -> list[P
     ate_txt = ""
     if rep.get("ate"):
         a = rep["ate"]
-        ate_txt = (f"ATE odometry {_num(a['odometry']['map'] and a['odometry']['map']['rmse'])}"
-                   f" m, corrected {_num(a['corrected']['map'] and a['corrected']['map']['rmse'])}"
-                   " m")
+        def rmse(name: str) -> str:
+            return _num(a[name]["map"] and a[name]["map"]["rmse"])
+
+        ate_txt = (f"ATE odometry {rmse('odometry')} m, corrected keyframes "
+                   f"{rmse('keyframes_corrected')} m (online {rmse('corrected')} m)")
     ax.set_title("\n".join(t for t in (title, f"{rep['accepted']} accepted, {rep['rejected']} "
                                        f"rejected loops; precision "
                                        f"{_num(rep.get('precision'), '.2f')}", ate_txt) if t))

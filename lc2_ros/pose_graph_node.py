@@ -8,10 +8,11 @@ retrieval node's PointCloud2 table). Publishes, all in ``nodes.map_frame``:
 * ``lc2/global_pose`` geometry_msgs/PoseWithCovarianceStamped after every keyframe and loop
   update: the latest keyframe's corrected pose with its marginal covariance from the graph
   (ROS order x y z roll pitch yaw, parent-frame axes);
-* ``lc2/map_to_odom`` geometry_msgs/TransformStamped (``map -> odom``), and on ``/tf`` when
-  tf2_ros is importable and ``nodes.publish_tf``;
-* ``lc2/path`` nav_msgs/Path of the corrected keyframes (at most every
-  ``nodes.path_period_s``, and after every loop update);
+* ``lc2/map_to_odom`` geometry_msgs/TransformStamped (``map -> odom``) with every odometry
+  message (its stamp), and on ``/tf`` when tf2_ros is importable and ``nodes.publish_tf``;
+* ``lc2/path`` nav_msgs/Path of the corrected keyframes: after every loop update, and
+  every ``nodes.path_period_s`` when keyframes were added (a path of thousands of poses is
+  not re-sent per keyframe);
 * ``lc2/loops`` visualization_msgs/MarkerArray: one arrow per loop from its corrected
   keyframe to its geotag, green accepted, red rejected, yellow pending.
 
@@ -29,7 +30,6 @@ keyframe), ``candidates_overflow``.
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -122,7 +122,8 @@ class PoseGraphNode(Lc2Node):
         self.subscribe(PointCloud2, "lc2/loop_candidates", self._on_candidates, qos,
                        "malformed_candidates")
         self._cov = np.zeros((6, 6))
-        self._path_t = 0.0
+        self._path_dirty = False
+        self.create_timer(nodes.path_period_s, self._on_path_timer)
         self._last_stamp_ns = 0
         self.get_logger().info(
             f"pose graph: {len(self.stage.graph)} keyframes resumed, rejection "
@@ -153,6 +154,12 @@ class PoseGraphNode(Lc2Node):
         out.twist = msg.twist
         self.pub_odom.publish(out)
         self.diag.published("lc2/odom_corrected")
+        tf = matrix_to_transform(res.map_to_odom, make_header(msg.header.stamp, map_frame),
+                                 self.cfg.nodes.odom_frame)
+        self.pub_tf.publish(tf)
+        self.diag.published("lc2/map_to_odom")
+        if self.tf is not None:
+            self.tf.sendTransform(tf)
         for exc in res.failed:
             self.diag.dropped(exc.reason, str(exc))
         if res.loops:
@@ -168,7 +175,7 @@ class PoseGraphNode(Lc2Node):
     # ------------------------------------------------------------------ outputs
 
     def _graph_changed(self, loops: bool) -> None:
-        """Publish the global pose, map -> odom and (throttled) the path."""
+        """Publish the global pose; the path now after loops, else by the path timer."""
         stamp_ns, pose, self._cov = self.stage.latest()
         nodes = self.cfg.nodes
         msg = PoseWithCovarianceStamped(header=make_header(stamp_ns, nodes.map_frame))
@@ -176,19 +183,17 @@ class PoseGraphNode(Lc2Node):
         msg.pose.covariance = self._cov.reshape(36).tolist()
         self.pub_pose.publish(msg)
         self.diag.published("lc2/global_pose")
-        tf = matrix_to_transform(self.stage.map_to_odom,
-                                 make_header(max(stamp_ns, self._last_stamp_ns),
-                                             nodes.map_frame), nodes.odom_frame)
-        self.pub_tf.publish(tf)
-        self.diag.published("lc2/map_to_odom")
-        if self.tf is not None:
-            self.tf.sendTransform(tf)
-        now = time.monotonic()
-        if loops or now - self._path_t >= nodes.path_period_s:
-            self._path_t = now
+        self._path_dirty = True
+        if loops:
             self._publish_path()
 
+    def _on_path_timer(self) -> None:
+        with self._core_lock:
+            if self._path_dirty:
+                self._publish_path()
+
     def _publish_path(self) -> None:
+        self._path_dirty = False
         frame = self.cfg.nodes.map_frame
         msg = PathMsg(header=make_header(self._last_stamp_ns, frame))
         for stamp, pose in zip(self.stage.graph.stamps, self.stage.corrected_keyframes(),

@@ -37,3 +37,38 @@ def rclpy_context():
         yield ctx
     finally:
         ctx.try_shutdown()
+
+
+def _self_database(dataset: Path, session: str, cfg, out: Path) -> Path:
+    """A database of ``session``'s own *range* descriptors at its image instants, geotagged
+    with its (noisy) GNSS geotags and labelled as the model's disparity encoder.
+
+    Retrieval then finds the revisited places whatever the shipped model's training, so
+    pipeline tests exercise loops, rejection and correction for real, independently of the
+    cross-modal model's quality.
+    """
+    import numpy as np
+
+    from lc2_core.database import EncoderInfo, PartData, create_database
+    from lc2_core.dataset import open_dataset
+    from lc2_core.model import load_model
+
+    ds = open_dataset(dataset)
+    s = ds.session(session)
+    model = load_model(None, cfg.model)
+    x = np.stack([model.prepare_range(np.asarray(s.range_images[i], np.float32),
+                                      cfg.camera.hfov_deg, cfg.camera.yaw_deg)
+                  for i in s.image_scan_index])
+    g = s.geotags
+    part = PartData(session, f"range descriptors of {session}",
+                    model.range_encoder.encode(x).astype(np.float32),
+                    np.column_stack([g.stamps, g.latlonalt, g.xyz, g.yaw]),
+                    [f"{session}/{j:06d}" for j in range(len(s.image_scan_index))])
+    create_database(out, part, EncoderInfo.of(model, "disparity"), tuple(ds.origin))
+    return out
+
+
+@pytest.fixture(scope="session")
+def self_database():
+    """The :func:`_self_database` builder (a fixture: test modules cannot import siblings)."""
+    return _self_database

@@ -115,7 +115,7 @@ def _scan_contexts(ds: Dataset, session: str, places: Places) -> np.ndarray:
 
 def run_benchmark(ds: Dataset, model: LC2Model, db_session: str, query_session: str, *,
                   thresholds_m: list[float], max_n: int = 25, batch_size: int = 32,
-                  crops: int = 8, scancontext: bool = True,
+                  crops: int = 2, scancontext: bool = True,
                   plot_dir: str | Path | None = None, progress: bool = True) -> Benchmark:
     """Encode both sessions and compute the metrics of every scenario and threshold.
 

@@ -8,6 +8,8 @@ rank and descriptor gates, then:
   arrived; then a *bootstrap* runs the batch solver (:func:`~lc2_core.posegraph.graph.solve`
   with ``pose_graph.rejection``) over everything so far and restarts iSAM2 from its result
   with the accepted loops (a single loop cannot be told true or false, a few can);
+  with ``rejection: none`` every loop is accepted, otherwise the tests below are the
+  information test's, whatever method the bootstrap used;
 * afterwards each new loop is tested on arrival against the current estimate: the
   studentised squared residual ``d2`` of its innovation, with the keyframe's marginal
   covariance from iSAM2, against the same threshold as the batch information test; a loop
@@ -15,7 +17,11 @@ rank and descriptor gates, then:
 * every ``online_check_every`` keyframes up to ``online_max_checks`` accepted loops
   (round robin) are re-tested with the loop left out; a loop that fails is removed from
   iSAM2 (its factor index), so a loop that slipped in is undone once evidence against it
-  accumulates.
+  accumulates, and a rejected one whose ``d2`` is now below half the threshold is
+  re-admitted (the hysteresis keeps loops near the threshold from flapping);
+* when ``2 * online_min_loops`` loops in a row are rejected on arrival, the graph itself is
+  suspect (a bootstrap misled by false loops): everything is re-solved in batch as in the
+  bootstrap.
 
 Outputs: corrected keyframe poses, the ``map -> odom`` correction, and the 6 x 6 pose
 covariance of the latest keyframe (GTSAM tangent order: rotation, then translation, in the
@@ -63,6 +69,8 @@ log = logging.getLogger(__name__)
 STATE_FORMAT = "lc2-pose-graph"
 _STATE_VERSION = 1
 _PENDING, _ACCEPTED, _REJECTED = 0, 1, 2
+#: A rejected loop is re-admitted only well inside the threshold (hysteresis: no flapping).
+_READMIT = 0.5
 
 
 @dataclass
@@ -103,6 +111,7 @@ class OnlinePoseGraph:
         self._bootstrapped = False
         self._recheck_cursor = 0
         self._edges: dict[int, LoopEdge] = {}
+        self._reject_streak = 0
         self._estimate: gtsam.Values | None = None
         self._isam = self._new_isam()
 
@@ -111,7 +120,8 @@ class OnlinePoseGraph:
     def _new_isam(self) -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
         params.relinearizeSkip = self.cfg.isam_relinearize_skip
-        params.setRelinearizeThreshold(0.01)
+        params.setRelinearizeThreshold(self.cfg.isam_relinearize_threshold)
+        params.enablePartialRelinearizationCheck = True
         params.setFactorization("QR")
         return gtsam.ISAM2(params)
 
@@ -281,7 +291,7 @@ class OnlinePoseGraph:
         nominal = float(np.linalg.norm(edge.nominal_information))
         w = 1.0 / (1.0 + d2 / edge.threshold_d2)
         tau = self.cfg.information_threshold or 0.5 * nominal
-        ok = d2 <= edge.threshold_d2
+        ok = d2 <= edge.threshold_d2 or self.cfg.rejection == "none"
         return LoopDecision(ok, "accepted" if ok else "low_information", d2=d2,
                             info_norm=w * nominal, tau=tau, weight=w)
 
@@ -300,8 +310,16 @@ class OnlinePoseGraph:
                 factors.add(loop_factor(edge))
                 rec.factor_index = self._update(factors, values)[-1]
                 rec.status = _ACCEPTED
+                self._reject_streak = 0
             else:
                 rec.status = _REJECTED
+                self._reject_streak += 1
+        if self._reject_streak >= 2 * self.cfg.online_min_loops:
+            # Every recent loop disagrees with the graph: the graph, not the loops, is
+            # likely wrong (e.g. a bootstrap on too few loops). Re-solve everything in batch.
+            log.info("online: %d loops in a row rejected; batch re-solve of all loops",
+                     self._reject_streak)
+            self._bootstrap()
         if recheck:
             self._recheck()
 
@@ -324,11 +342,12 @@ class OnlinePoseGraph:
             edge = self._edge(rec)
             in_graph = rec.status == _ACCEPTED
             decision = self._decide(edge, self._d2(rec, edge, in_graph=in_graph))
-            rec.decision = decision
+            if in_graph or decision.d2 <= _READMIT * edge.threshold_d2:
+                rec.decision = decision
             if in_graph and not decision.accepted:
                 remove.append(rec.factor_index)
                 rec.status, rec.factor_index = _REJECTED, -1
-            elif not in_graph and decision.accepted:
+            elif not in_graph and decision.d2 <= _READMIT * edge.threshold_d2:
                 f, v = self._geotag_prior(rec, edge)
                 readmit.push_back(f)
                 readmit_values.insert(v)
@@ -343,7 +362,8 @@ class OnlinePoseGraph:
 
     def _bootstrap(self) -> None:
         """Batch-solve everything so far and restart iSAM2 from the result."""
-        usable = [r for r in self._loops if r.status in (_PENDING, _ACCEPTED)]
+        usable = [r for r in self._loops if r.status in (_PENDING, _ACCEPTED) or (
+            r.status == _REJECTED and r.decision.reason == "low_information")]
         loops = [GeotagLoop(r.keyframe, r.candidate.db_index, r.candidate.xyz, r.candidate.yaw)
                  for r in usable]
         lg = build_geotag_graph(np.stack(self._odom), loops, self.cfg)
@@ -352,6 +372,7 @@ class OnlinePoseGraph:
             rec.decision = dec
             rec.status = _ACCEPTED if dec.accepted else _REJECTED
         self._anchor = lg.initial.atPose3(keyframe_key(0)).matrix()
+        self._reject_streak = 0
         self._restart(result.poses)
         log.info("bootstrap: %d of %d loops accepted", int(result.accepted.sum()), len(usable))
 

@@ -50,7 +50,7 @@ from lc2_core.train.kmeans import kmeans
 from lc2_core.train.losses import contrastive_loss, triplet_loss
 from lc2_core.train.psi import psi_matrix
 
-__all__ = ["TrainResult", "Triplet", "aligned_crop", "fit_whitening",
+__all__ = ["TrainResult", "Triplet", "aligned_crop", "cosine_lr", "fit_whitening",
            "init_netvlad", "mine_triplets", "phase1_loss", "phase1_views", "phase2_loss",
            "train"]
 
@@ -440,6 +440,18 @@ def _steps(n_items: int, per_batch: int, cfg: Config) -> int:
     return cfg.train.steps_per_epoch or max(1, math.ceil(n_items / per_batch))
 
 
+def cosine_lr(base: float, final: float, step: int, total: int) -> float:
+    """Learning rate of ``step`` (0-based) of ``total`` under a cosine decay from ``base`` to
+    ``final * base`` at the last step; ``final`` 1 keeps it constant.
+
+    It depends only on the global step, so a resumed run follows the same schedule.
+    """
+    if total <= 1 or final >= 1.0:
+        return base
+    frac = min(max(step / (total - 1), 0.0), 1.0)
+    return base * (final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+
 def train(data: str | Path | Dataset, cfg: Config, out_dir: str | Path, *,
           resume: bool = False, progress: bool = True,
           command: str = "") -> TrainResult:
@@ -502,6 +514,10 @@ def train(data: str | Path | Dataset, cfg: Config, out_dir: str | Path, *,
             bar = tqdm(range(steps), desc=f"phase 1 epoch {epoch + 1}/{t.phase1_epochs}",
                        disable=not progress)
             for step in bar:
+                lr = cosine_lr(t.phase1_lr, t.phase1_lr_final, epoch * steps + step,
+                               t.phase1_epochs * steps)
+                for group in opt1.param_groups:
+                    group["lr"] = lr
                 views = phase1_views(places, neigh, t.phase1_places, rng)
                 loss = phase1_loss(phase1, places, views, cfg, rng)
                 opt1.zero_grad()
@@ -510,7 +526,7 @@ def train(data: str | Path | Dataset, cfg: Config, out_dir: str | Path, *,
                 losses.append(float(loss.detach()))
                 bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
                 metrics.write(phase=1, epoch=epoch, step=step, loss=float(loss.detach()),
-                              time_s=round(time.perf_counter() - t0, 2))
+                              lr=lr, time_s=round(time.perf_counter() - t0, 2))
             final["phase1_loss"] = float(np.mean(losses))
             metrics.write(phase=1, epoch=epoch, epoch_loss=final["phase1_loss"])
             _save_checkpoint(out, phase1, opt1, {"phase": 1, "epoch": epoch + 1})

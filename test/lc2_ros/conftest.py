@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -10,18 +12,25 @@ from typing import Any
 import numpy as np
 import pytest
 
+_SEQ = itertools.count()
+
 
 class RosHarness:
-    """Nodes under test plus a tester node on one executor, in one rclpy context."""
+    """Nodes under test plus a tester node on one executor, in one rclpy context.
 
-    def __init__(self, context: Any, threads: int = 0) -> None:
+    Everything lives under a namespace of its own (``ns``; topics are relative), so traffic
+    of any other ROS process on this host - even one in the same domain - cannot reach it.
+    """
+
+    def __init__(self, context: Any, threads: int = 0, namespace: str | None = None) -> None:
         from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
         from rclpy.node import Node
 
         self.context = context
         self.executor = (MultiThreadedExecutor(num_threads=threads, context=context) if threads
                          else SingleThreadedExecutor(context=context))
-        self.tester = Node("lc2_tester", context=context)
+        self.ns = namespace or f"/lc2test_{os.getpid()}_{next(_SEQ)}"
+        self.tester = Node("lc2_tester", namespace=self.ns, context=context)
         self.executor.add_node(self.tester)
         self.nodes: list[Any] = []
 

@@ -60,8 +60,11 @@ def _launch(params: Path, *extra: str) -> subprocess.Popen[str]:
 
 
 def _wait_nodes(ros: Any, proc: subprocess.Popen[str], names: set[str], timeout: float) -> None:
-    ok = ros.spin_until(lambda: names <= set(ros.tester.get_node_names())
-                        or proc.poll() is not None, timeout)
+    def up() -> bool:
+        mine = {n for n, ns in ros.tester.get_node_names_and_namespaces() if ns == ros.ns}
+        return names <= mine
+
+    ok = ros.spin_until(lambda: up() or proc.poll() is not None, timeout)
     if not ok or proc.poll() is not None:
         proc.kill()
         pytest.fail(f"nodes did not come up: {proc.communicate()[0][-3000:]}")
@@ -73,7 +76,8 @@ def test_launch_comes_up_and_stops_cleanly(ros: Any, tmp_path: Path, tiny_model_
                                            tiny_database: Path, mode: str, sig: int) -> None:
     params = _params_file(tmp_path, tiny_model_dir, tiny_database)
     extra = ["--processes"] if mode == "processes" else []
-    proc = _launch(params, *extra, "--remap", "points:=lidar/points")
+    proc = _launch(params, *extra, "--remap", "points:=lidar/points",
+                   "--ros-arg=-r", f"--ros-arg=__ns:={ros.ns}")
     try:
         _wait_nodes(ros, proc, set(NODES), 60.0)
         children = _children(proc.pid)

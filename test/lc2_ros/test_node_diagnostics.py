@@ -25,7 +25,8 @@ def test_throttle_once_per_kind_per_period() -> None:
 
 
 def test_status_carries_rates_drops_latency_and_level(ros: Any) -> None:
-    node = ros.add(RangeImageNode(context=ros.context, parameter_overrides=[
+    node = ros.add(RangeImageNode(context=ros.context, namespace=ros.ns,
+        parameter_overrides=[
         Parameter("nodes.points_sensor_qos", value=False),
         Parameter("nodes.diagnostics_period_s", value=0.2)]))
     got = ros.collect(DiagnosticArray, "/diagnostics")
@@ -38,7 +39,8 @@ def test_status_carries_rates_drops_latency_and_level(ros: Any) -> None:
     def warn_status() -> dict[str, str] | None:
         for arr in got:
             for st in arr.status:
-                if st.name == "lc2/range_image_node" and st.level == DiagnosticStatus.WARN:
+                if (st.hardware_id == node.get_fully_qualified_name()
+                        and st.level == DiagnosticStatus.WARN):
                     return {kv.key: kv.value for kv in st.values}
         return None
 
@@ -52,21 +54,26 @@ def test_status_carries_rates_drops_latency_and_level(ros: Any) -> None:
     # a quiet period turns the status back to OK
     got.clear()
     assert ros.spin_until(lambda: any(st.level == DiagnosticStatus.OK for a in got
-                                      for st in a.status), timeout=5.0)
+                                      for st in a.status
+                                      if st.hardware_id == node.get_fully_qualified_name()),
+                          timeout=5.0)
 
 
 def test_use_sim_time_follows_a_replayed_clock(ros: Any) -> None:
     from builtin_interfaces.msg import Time
     from rosgraph_msgs.msg import Clock
 
-    ros.add(RangeImageNode(context=ros.context, parameter_overrides=[
+    node = ros.add(RangeImageNode(context=ros.context, namespace=ros.ns,
+        parameter_overrides=[
         Parameter("use_sim_time", value=True),
         Parameter("nodes.diagnostics_period_s", value=0.1)]))
     got = ros.collect(DiagnosticArray, "/diagnostics")
     clock = ros.publisher(Clock, "/clock")
     for k in range(1, 60):  # timers run on the replayed clock: advance it 0.05 s per step
         clock.publish(Clock(clock=Time(sec=500 + k // 20, nanosec=(k % 20) * 50_000_000)))
-        if ros.spin_until(lambda: bool(got), timeout=0.05):
+        if ros.spin_until(lambda: any(a.status[0].hardware_id == node.get_fully_qualified_name()
+                                      for a in got), timeout=0.05):
             break
-    assert got, "no diagnostics on sim time"
-    assert got[0].header.stamp.sec >= 500
+    mine = [a for a in got if a.status[0].hardware_id == node.get_fully_qualified_name()]
+    assert mine, "no diagnostics on sim time"
+    assert mine[0].header.stamp.sec >= 500

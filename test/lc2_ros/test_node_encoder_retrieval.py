@@ -46,7 +46,8 @@ def _cfg(model: Path, db: Path | None = None) -> Config:
 
 
 def test_encoder_node_descriptors_equal_the_core(ros: Any, tiny_model_dir: Path) -> None:
-    ros.add(EncoderNode(context=ros.context, parameter_overrides=_params(tiny_model_dir)))
+    ros.add(EncoderNode(context=ros.context, namespace=ros.ns,
+        parameter_overrides=_params(tiny_model_dir)))
     out = ros.collect(Image, "lc2/descriptor")
     pub = ros.publisher(Image, "lc2/range_image")
     img = _range_image()
@@ -66,7 +67,8 @@ def test_encoder_node_descriptors_equal_the_core(ros: Any, tiny_model_dir: Path)
                                               ("short_data", "malformed_image")])
 def test_encoder_node_drops_bad_images(ros: Any, tiny_model_dir: Path, case: str,
                                        reason: str) -> None:
-    node = ros.add(EncoderNode(context=ros.context, parameter_overrides=_params(tiny_model_dir)))
+    node = ros.add(EncoderNode(context=ros.context, namespace=ros.ns,
+        parameter_overrides=_params(tiny_model_dir)))
     out = ros.collect(Image, "lc2/descriptor")
     pub = ros.publisher(Image, "lc2/range_image")
     header = make_header(S, "os_lidar")
@@ -85,7 +87,8 @@ def test_encoder_node_drops_bad_images(ros: Any, tiny_model_dir: Path, case: str
 
 
 def test_encoder_node_camera_queries(ros: Any, tiny_model_dir: Path) -> None:
-    ros.add(EncoderNode(context=ros.context, parameter_overrides=_params(
+    ros.add(EncoderNode(context=ros.context, namespace=ros.ns,
+        parameter_overrides=_params(
         tiny_model_dir, **{"nodes.camera_queries": True})))
     out = ros.collect(Image, "lc2/descriptor")
     pub = ros.publisher(Image, "camera/disparity")
@@ -104,7 +107,8 @@ def test_encoder_node_missing_model_is_one_clear_error(rclpy_context: Any,
 
 def test_retrieval_node_candidates_table(ros: Any, tiny_model_dir: Path,
                                          tiny_database: Path) -> None:
-    node = ros.add(RetrievalNode(context=ros.context, parameter_overrides=_params(
+    node = ros.add(RetrievalNode(context=ros.context, namespace=ros.ns,
+        parameter_overrides=_params(
         tiny_model_dir, tiny_database, **{"retrieval.top_k": 3})))
     out = ros.collect(PointCloud2, "lc2/loop_candidates")
     pub = ros.publisher(Image, "lc2/descriptor")
@@ -130,7 +134,8 @@ def test_retrieval_node_candidates_table(ros: Any, tiny_model_dir: Path,
 
 def test_retrieval_node_drops_wrong_descriptors_and_keeps_serving(
         ros: Any, tiny_model_dir: Path, tiny_database: Path) -> None:
-    node = ros.add(RetrievalNode(context=ros.context, parameter_overrides=_params(
+    node = ros.add(RetrievalNode(context=ros.context, namespace=ros.ns,
+        parameter_overrides=_params(
         tiny_model_dir, tiny_database)))
     out = ros.collect(PointCloud2, "lc2/loop_candidates")
     pub = ros.publisher(Image, "lc2/descriptor")

@@ -14,6 +14,7 @@ the nodes must give exactly what the lc2_core stages give offline.
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Any
 
 import numpy as np
@@ -122,8 +123,10 @@ def test_four_nodes_in_one_process_correct_the_drift(street_setup: dict[str, Any
     from lc2_ros.launcher import create_nodes, ros_arguments
 
     ctx = Context()
-    rclpy.init(args=["test", *ros_arguments(street_setup["params"])], context=ctx)
-    ros = ros_harness(ctx, threads=4)
+    ns = f"/lc2test_integration_{os.getpid()}"
+    rclpy.init(args=["test", *ros_arguments(street_setup["params"], (), ["-r", f"__ns:={ns}"])],
+               context=ctx)
+    ros = ros_harness(ctx, threads=4, namespace=ns)
     try:
         nodes = {n.get_name(): ros.add(n) for n in create_nodes(ctx)}
         images = ros.collect(Image, "lc2/range_image", 50)

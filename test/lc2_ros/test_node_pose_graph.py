@@ -21,6 +21,7 @@ from lc2_ros.conversions import (
     matrix_to_odometry,
     odometry_to_matrix,
     stamp_to_ns,
+    transform_to_matrix,
 )
 from lc2_ros.pose_graph_node import PoseGraphNode
 from lc2_ros.retrieval_node import CANDIDATE_DTYPE
@@ -52,8 +53,9 @@ def _table(stamp: int, rows: list[tuple[float, float, int]]) -> PointCloud2:
 
 
 def _start(ros: Any, **over: Any) -> PoseGraphNode:
-    params = {"nodes.log_throttle_s": 60.0, "nodes.path_period_s": 0.01, **over}
-    return ros.add(PoseGraphNode(context=ros.context, parameter_overrides=[
+    params = {"nodes.log_throttle_s": 60.0, "nodes.path_period_s": 0.05, **over}
+    return ros.add(PoseGraphNode(context=ros.context, namespace=ros.ns,
+        parameter_overrides=[
         Parameter(k, value=v) for k, v in params.items()]))
 
 
@@ -84,7 +86,7 @@ def test_loops_correct_the_drift(ros: Any) -> None:
     cand_pub = ros.publisher(PointCloud2, "lc2/loop_candidates")
     gt, od = _trajectories()
     _drive(ros, node, od_pub, cand_pub, gt, od)
-    assert ros.spin_until(lambda: len(corrected) == len(od))
+    assert ros.spin_until(lambda: len(corrected) == len(tfs) == len(od))
     assert node.diag.snapshot()["drops"] == {}
     by_stamp = {stamp_to_ns(m.header.stamp): odometry_to_matrix(m) for m in corrected}
     assert {m.header.frame_id for m in corrected} == {"map"}
@@ -104,7 +106,10 @@ def test_loops_correct_the_drift(ros: Any) -> None:
     tf = tfs[-1]
     assert (tf.header.frame_id, tf.child_frame_id) == ("map", "odom")
     assert np.linalg.norm([tf.transform.translation.x, tf.transform.translation.y]) > 1.0
-    assert len(paths[-1].poses) == len(node.stage.graph)
+    assert stamp_to_ns(tf.header.stamp) == T0 + (len(od) - 1) * S // 10
+    np.testing.assert_allclose(transform_to_matrix(tf.transform) @ od[-1],
+                               by_stamp[stamp_to_ns(tf.header.stamp)], atol=1e-6)
+    assert ros.spin_until(lambda: len(paths[-1].poses) == len(node.stage.graph), 5.0)
     status = {tuple(round(v, 2) for v in (m.color.r, m.color.g)) for m in markers[-1].markers}
     assert (0.1, 0.9) in status  # accepted loops are green
 
@@ -144,7 +149,8 @@ def test_candidates_without_keyframe_and_bad_tables_are_dropped(ros: Any) -> Non
 
 def test_save_service_and_resume(ros: Any, tmp_path: Path) -> None:
     path = tmp_path / "graph.npz"
-    node = _start(ros, **{"nodes.graph_path": str(path)})
+    # this drive has 8 loops: bootstrap after 3 so the saved graph holds accepted loops
+    node = _start(ros, **{"nodes.graph_path": str(path), "pose_graph.online_min_loops": 3})
     od_pub = ros.publisher(Odometry, "odom")
     cand_pub = ros.publisher(PointCloud2, "lc2/loop_candidates")
     gt, od = _trajectories(80)
@@ -162,7 +168,7 @@ def test_save_service_and_resume(ros: Any, tmp_path: Path) -> None:
     ros.nodes.remove(node)
     node.destroy_node()
     # a restarted node resumes with the same keyframes and accepted loops
-    again = _start(ros, **{"nodes.graph_path": str(path)})
+    again = _start(ros, **{"nodes.graph_path": str(path), "pose_graph.online_min_loops": 3})
     assert len(again.stage.graph) == len(before)
     assert sum(r.status == 1 for r in again.stage.graph.loops) == accepted
     np.testing.assert_allclose(again.stage.corrected_keyframes()[:, :3, 3], before[:, :3, 3],

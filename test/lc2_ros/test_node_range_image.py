@@ -40,7 +40,8 @@ def _odom(stamp: int, x: float) -> Odometry:
 def _start(ros: Any, **over: Any) -> tuple[RangeImageNode, list[Image], Any, Any]:
     params = {"nodes.points_sensor_qos": False, "keyframe.distance_m": 0.0,
               "keyframe.query_distance_m": 0.0, "nodes.log_throttle_s": 60.0, **over}
-    node = ros.add(RangeImageNode(context=ros.context, parameter_overrides=[
+    node = ros.add(RangeImageNode(context=ros.context, namespace=ros.ns,
+        parameter_overrides=[
         Parameter(k, value=v) for k, v in params.items()]))
     out = ros.collect(Image, "lc2/range_image")
     return node, out, ros.publisher(PointCloud2, "points"), ros.publisher(Odometry, "odom")
@@ -153,7 +154,8 @@ def test_odometry_backwards_and_jumping_is_dropped(ros: Any) -> None:
 
 
 def test_sensor_data_qos_subscription_takes_best_effort_clouds(ros: Any) -> None:
-    ros.add(RangeImageNode(context=ros.context, parameter_overrides=[
+    ros.add(RangeImageNode(context=ros.context, namespace=ros.ns,
+        parameter_overrides=[
         Parameter("keyframe.query_distance_m", value=0.0)]))
     out = ros.collect(Image, "lc2/range_image")
     pc = ros.publisher(PointCloud2, "points", qos_profile_sensor_data)

@@ -184,3 +184,15 @@ def test_flops_of_variants() -> None:
 def test_default_model_path_is_package_data() -> None:
     path = default_model_path()
     assert path.name == "lc2-light" and path.parent.name == "models"
+
+
+def test_shipped_model_loads_and_encodes() -> None:
+    model = load_model()
+    meta = read_model_config(default_model_path())
+    assert model.name == "lc2-light" and model.input_shape == (32, 128)
+    assert model.range_encoder.weights_sha256 == meta["encoders"]["range"]["sha256"]
+    pano = np.full((64, 1024), 12.0, dtype=np.float32)
+    x = model.prepare_range(pano, 90.0, 0.0)
+    d = model.range_encoder.encode(x[None])
+    assert d.shape == (1, meta["encoders"]["range"]["dim"])
+    np.testing.assert_allclose(np.linalg.norm(d), 1.0, atol=1e-5)

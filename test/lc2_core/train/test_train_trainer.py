@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from lc2_core.dataset import open_dataset
 from lc2_core.model import build_model, load_model
 from lc2_core.train.data import disparity_rows, load_places
 from lc2_core.train.trainer import (
+    cosine_lr,
     init_netvlad,
     mine_triplets,
     phase1_loss,
@@ -176,3 +178,25 @@ def test_gem_pooling_stops_after_phase1_and_phase1_model_is_kept(tiny_town: Path
     assert not any(r.get("phase") == 2 for r in rows)
     phase1 = load_model(tmp_path / "g" / "phase1")
     assert phase1.range_encoder.weights_sha256 == res.model.range_encoder.weights_sha256
+
+
+def test_cosine_lr_decays_from_base_to_final_fraction() -> None:
+    assert cosine_lr(1e-3, 0.05, 0, 11) == pytest.approx(1e-3)
+    assert cosine_lr(1e-3, 0.05, 5, 11) == pytest.approx(1e-3 * (0.05 + 0.95 * 0.5))
+    assert cosine_lr(1e-3, 0.05, 10, 11) == pytest.approx(5e-5)
+    assert cosine_lr(1e-3, 1.0, 7, 11) == 1e-3  # final 1 = constant
+    assert cosine_lr(2e-3, 0.1, 0, 1) == 2e-3  # a single step keeps the base
+
+
+def test_phase1_lr_schedule_is_applied_per_step(tiny_town: Path, tmp_path: Path) -> None:
+    cfg = dataclasses.replace(
+        TINY, model=dataclasses.replace(TINY.model, pooling="gem"),
+        train=dataclasses.replace(TINY.train, phase1_epochs=2, phase1_lr=1e-3,
+                                  phase1_lr_final=0.1))
+    train(tiny_town, cfg, tmp_path / "m", progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "m" / "metrics.jsonl").read_text()
+            .splitlines()]
+    lrs = [r["lr"] for r in rows if r.get("phase") == 1 and "step" in r]
+    assert len(lrs) == 4  # 2 epochs x 2 steps
+    assert lrs[0] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(1e-4)
+    assert all(a > b for a, b in itertools.pairwise(lrs))

@@ -1,0 +1,164 @@
+"""lc2 offline: the node stages over a tiny synthetic bag, its files, and the report maths.
+
+The database of these tests holds the *range* descriptors of the query session's own scans
+at its image instants (labelled as the shipped model's disparity encoder, which the
+retrieval stage checks): retrieval then finds the right places whatever the model's
+training, so the loops, the rejection and the correction are exercised for real.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lc2_core.config import config_from_dict
+from lc2_core.errors import OfflineError
+from lc2_core.geometry import yaw_matrix
+from lc2_core.trajectory import Trajectory, read_tum
+
+TINY = {
+    "sensor": {"preset": "vlp-16", "columns": 512},
+    "sim": {"blocks_x": 2, "blocks_y": 2, "route_length_m": 150.0, "sessions": ["night"],
+            "odom_heading_error_deg": 4.0, "image_spacing_m": 2.0, "write_png": False},
+    "model": {"inference": "eager", "threads": 1},
+    # with the default 3, the bootstrap took a GNSS-outlier geotag near the start together
+    # with two true loops, and every later true loop failed the test (ATE 58 m)
+    "pose_graph": {"online_min_loops": 5},
+}
+
+
+@pytest.fixture(scope="module")
+def town(self_database, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A tiny simulated town (one session with a bag) and its self database."""
+    from lc2_core.sim import simulate
+
+    tmp = tmp_path_factory.mktemp("offline")
+    cfg = config_from_dict(TINY)
+    simulate(cfg, tmp / "ds", progress=False)
+    db = self_database(tmp / "ds", "night", cfg, tmp / "db")
+    cfg = config_from_dict({**TINY, "database": {"path": str(db)}})
+    config = tmp / "tiny.yaml"
+    config.write_text(json.dumps(TINY))  # JSON is YAML
+    return {"cfg": cfg, "dataset": tmp / "ds", "bag": tmp / "ds" / "night" / "bag", "db": db,
+            "config": config, "tmp": tmp}
+
+
+def test_cli_writes_the_stated_files(town: dict, capsys: pytest.CaptureFixture) -> None:
+    from lc2_core.cli.main import main
+
+    out = town["tmp"] / "cli"
+    rc = main(["offline", str(town["bag"]), "--db", str(town["db"]), "--config",
+               str(town["config"]), "--out", str(out), "--no-progress"])
+    assert rc == 0
+    for name in ("summary.json", "config.yaml", "odom.tum", "corrected.tum", "keyframes.tum",
+                 "keyframes_corrected.tum", "queries.csv", "candidates.csv", "loops.csv",
+                 "graph.npz", "gt.tum", "report.json", "trajectories.png"):
+        assert (out / name).is_file(), name
+    summary = json.loads((out / "summary.json").read_text())
+    counts = summary["counts"]
+    odom = read_tum(out / "odom.tum")
+    assert counts["odom"] == counts["scans"] == len(odom) == len(read_tum(out / "gt.tum"))
+    kf = read_tum(out / "keyframes.tum")
+    assert counts["keyframes"] == len(kf) == len(read_tum(out / "keyframes_corrected.tum"))
+    # keyframes every keyframe.distance_m (1 m) of travelled odometry path, queries every 5 m
+    path = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(odom.positions, axis=0), axis=1))]
+    at = np.searchsorted(odom.stamps, kf.stamps - 1e-6)
+    np.testing.assert_allclose(odom.stamps[at], kf.stamps, atol=1e-6)
+    step = np.diff(path).max()
+    assert np.all(np.diff(path[at]) >= 1.0 - 1e-9) and np.all(np.diff(path[at]) < 1.0 + step)
+    with open(out / "queries.csv") as fh:
+        q = np.array([float(r["keyframe_stamp"]) for r in csv.DictReader(fh)])
+    assert len(q) == counts["queries"] > 10
+    qpath = path[np.searchsorted(odom.stamps, q - 1e-6)]
+    assert np.all(np.diff(qpath) >= 5.0 - 1e-9) and np.all(np.diff(qpath) < 5.0 + step)
+    with open(out / "candidates.csv") as fh:
+        cands = list(csv.DictReader(fh))
+    assert len(cands) == counts["candidates"] == 5 * counts["queries"]  # retrieval.top_k
+    with open(out / "loops.csv") as fh:
+        loops = list(csv.DictReader(fh))
+    assert len(loops) == counts["loops"] == len(cands)
+    accepted = [r for r in loops if r["status"] == "accepted"]
+    assert len(accepted) == counts["accepted"] > 3
+    assert {r["reason"] for r in loops if r["status"] == "rejected"} <= {"rank",
+                                                                        "low_information"}
+    assert all(int(r["rank"]) == 0 for r in accepted)  # pose_graph.loop_top_k = 1
+    report = json.loads((out / "report.json").read_text())
+    assert report["precision"] >= 0.9  # a GNSS outlier geotag may pass
+    ate = report["ate"]
+    assert ate["odometry"]["map"]["rmse"] > 2.0  # the 4 degree heading error
+    assert ate["keyframes_corrected"]["map"]["rmse"] < 0.6 * ate["odometry"]["map"]["rmse"]
+    text = capsys.readouterr().out
+    assert "precision of accepted loops" in text and "ATE RMSE" in text
+
+
+def test_session_and_bag_give_the_same_run(town: dict) -> None:
+    from lc2_core.offline import BagInput, SessionInput, run_offline
+
+    a = run_offline(BagInput(town["bag"]), town["cfg"], progress=False)
+    b = run_offline(SessionInput(town["dataset"], "night"), town["cfg"], progress=False)
+    np.testing.assert_array_equal(a.keyframes.stamps, b.keyframes.stamps)
+    # the session's odom.tum has 6 decimals, the bag the full doubles
+    np.testing.assert_allclose(a.odom.poses, b.odom.poses, atol=1e-5)
+    assert [(c.query_stamp, c.db_index, c.rank) for c in a.candidates] == \
+        [(c.query_stamp, c.db_index, c.rank) for c in b.candidates]
+    assert [(r.keyframe, r.status) for r in a.loops] == [(r.keyframe, r.status) for r in b.loops]
+    np.testing.assert_allclose(a.keyframes_corrected.poses, b.keyframes_corrected.poses,
+                               atol=1e-4)
+    np.testing.assert_allclose(a.corrected.poses, b.corrected.poses, atol=1e-4)
+    assert a.truth is not None and b.truth is not None
+    np.testing.assert_allclose(a.truth.poses, b.truth.poses, atol=1e-6)
+
+
+def test_window_and_bad_inputs(town: dict) -> None:
+    from lc2_core.offline import BagInput, open_input, run_offline
+
+    short = run_offline(BagInput(town["bag"], duration_s=5.0), town["cfg"], progress=False)
+    stamps = short.odom.stamps
+    assert len(stamps) > 0 and stamps[-1] - stamps[0] < 5.0
+    full = run_offline(BagInput(town["bag"]), town["cfg"], progress=False)
+    assert len(full.odom) > len(short.odom)
+    with pytest.raises(OfflineError, match="choose a session"):
+        open_input(town["dataset"])
+    with pytest.raises(OfflineError, match="does not exist"):
+        open_input(town["tmp"] / "nope")
+    with pytest.raises(OfflineError, match="dataset folders"):
+        open_input(town["bag"], "night")
+    other = config_from_dict({**TINY, "sensor": {"preset": "os1-64"},
+                              "database": {"path": str(town["db"])}})
+    with pytest.raises(OfflineError, match="recorded with vlp-16"):
+        run_offline(open_input(town["dataset"], "night"), other, progress=False)
+
+
+def test_ate_and_association_on_known_trajectories() -> None:
+    from lc2_core.evaluation.trajectory_metrics import align_se3
+    from lc2_core.report import associate, ate
+
+    stamps = np.arange(20) * 0.5
+    gt = Trajectory(stamps, np.stack([yaw_matrix(0.1 * i, (i, 0.5 * i * i, 0.0))
+                                      for i in range(20)]))
+    shifted = Trajectory(stamps + 0.001, gt.poses.copy())
+    shifted.poses[:, :3, 3] += [3.0, 4.0, 0.0]
+    res = ate(shifted, gt)
+    assert res is not None and res["n"] == 20
+    assert res["rmse"] == pytest.approx(5.0) and res["max"] == pytest.approx(5.0)
+    aligned = ate(shifted, gt, align=True)
+    assert aligned is not None and aligned["rmse"] < 1e-9
+    rot = yaw_matrix(0.7, (1.0, -2.0, 0.5))
+    moved = gt.positions @ rot[:3, :3].T + rot[:3, 3]
+    np.testing.assert_allclose(align_se3(gt.positions, moved), rot, atol=1e-9)
+    i, j = associate(Trajectory(np.array([0.26, 1.0, 7.01]), gt.poses[:3]), gt, max_dt_s=0.02)
+    assert i.tolist() == [1, 2] and j.tolist() == [2, 14]
+    assert ate(Trajectory(stamps[:2], gt.poses[:2]), gt) is None
+
+
+def test_a_bag_without_the_input_topics_is_refused(town: dict, real_data: Path) -> None:
+    from lc2_core.errors import BagError
+    from lc2_core.offline import BagInput, run_offline
+
+    nav2 = real_data / "nav2_odometry" / "nav2_turtlebot.mcap"
+    with pytest.raises(BagError, match="has no topic /points"):
+        run_offline(BagInput(nav2), town["cfg"], progress=False)
