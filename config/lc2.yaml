@@ -84,6 +84,7 @@
       pcm_drift: 0.05  # PCM: odometry drift allowed per metre travelled between two loops' keyframes. [>= 0.0]
       online_check_every: 10  # Online: rerun the rejection every this many keyframes (and whenever loops are pending). [>= 1]
       online_min_loops: 5  # Online: loops held before the first (bootstrap) solve; twice this many rejected in a row trigger a batch re-solve. [>= 1]
+      online_min_span_m: 0.0  # Online: the bootstrap also waits until the held loops' keyframes span this far (odometry): the heading is unobservable from loops a few metres apart; 0 = off. [>= 0.0]
       online_max_checks: 10  # Online: most loops re-tested per scheduled run (bounds the cost per keyframe). [>= 0]
       isam_relinearize_skip: 10  # iSAM2 relinearisation interval (updates). [>= 1]
       isam_relinearize_threshold: 0.1  # iSAM2 relinearises a variable whose update exceeds this (tangent-space norm). [> 0.0]

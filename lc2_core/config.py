@@ -228,6 +228,10 @@ class PoseGraphConfig:
     online_min_loops: int = _p(5, "Online: loops held before the first (bootstrap) solve; "
                                "twice this many rejected in a row trigger a batch re-solve.",
                                ge=1)
+    online_min_span_m: float = _p(0.0, "Online: the bootstrap also waits until the held "
+                                  "loops' keyframes span this far (odometry): the heading is "
+                                  "unobservable from loops a few metres apart; 0 = off.",
+                                  ge=0.0)
     online_max_checks: int = _p(10, "Online: most loops re-tested per scheduled run (bounds "
                                 "the cost per keyframe).", ge=0)
     isam_relinearize_skip: int = _p(10, "iSAM2 relinearisation interval (updates).", ge=1)

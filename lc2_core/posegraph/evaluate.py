@@ -158,7 +158,7 @@ def gt_candidates(ds: Any, session: str, db_session: str, *, false_ratio: float,
 
 
 def model_candidates(ds: Any, model: Any, session: str, db_session: str, *, top_k: int = 1,
-                     crops: int = 8, batch_size: int = 32) -> list[LoopCandidate]:
+                     crops: int = 2, batch_size: int = 32) -> list[LoopCandidate]:
     """Candidates from the encoders: the 3D-2D retrieval of lc2's relocalizer.
 
     Each image of ``session`` is a query: its simultaneous scan's range crops are encoded and

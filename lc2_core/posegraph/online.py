@@ -5,9 +5,11 @@ and one odometry factor to an iSAM2 instance (bounded cost). Loop candidates go 
 rank and descriptor gates, then:
 
 * before the graph has any accepted loop, they are held until ``online_min_loops`` have
-  arrived; then a *bootstrap* runs the batch solver (:func:`~lc2_core.posegraph.graph.solve`
-  with ``pose_graph.rejection``) over everything so far and restarts iSAM2 from its result
-  with the accepted loops (a single loop cannot be told true or false, a few can);
+  arrived (and, with ``online_min_span_m`` > 0, their keyframes span that much odometry:
+  loops a few metres apart cannot fix the heading); then a *bootstrap* runs the batch solver
+  (:func:`~lc2_core.posegraph.graph.solve` with ``pose_graph.rejection``) over everything
+  so far and restarts iSAM2 from its result with the accepted loops (a single loop cannot
+  be told true or false, a few can);
   with ``rejection: none`` every loop is accepted, otherwise the tests below are the
   information test's, whatever method the bootstrap used;
 * afterwards each new loop is tested on arrival against the current estimate: the
@@ -299,7 +301,8 @@ class OnlinePoseGraph:
         """Handle pending loops, then (``recheck``) the scheduled re-check."""
         pending = [r for r in self._loops if r.status == _PENDING]
         if not self._bootstrapped:
-            if len(pending) >= self.cfg.online_min_loops:
+            if (len(pending) >= self.cfg.online_min_loops
+                    and self._span(pending) >= self.cfg.online_min_span_m):
                 self._bootstrap()
             return
         for rec in pending:
@@ -322,6 +325,12 @@ class OnlinePoseGraph:
             self._bootstrap()
         if recheck:
             self._recheck()
+
+    def _span(self, records: list[LoopRecord]) -> float:
+        """Largest horizontal odometry distance between the keyframes of ``records``: the
+        lever arm that makes the map heading observable from position-only loops."""
+        xy = np.array([self._odom[r.keyframe][:2, 3] for r in records])
+        return float(np.max(np.linalg.norm(xy[:, None] - xy[None], axis=-1))) if len(xy) else 0.0
 
     def _recheck(self) -> None:
         """Re-test up to ``online_max_checks`` loops (round robin over the accepted ones and

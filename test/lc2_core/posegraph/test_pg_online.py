@@ -103,3 +103,18 @@ def test_online_refuses_bad_input(square):
         og.add_keyframe(stamps[0], odom[1])
     np.testing.assert_allclose(og.map_to_odom(), np.eye(4), atol=1e-9)
     assert np.allclose(se3_inverse(og.latest_pose()) @ odom[0], np.eye(4))
+
+
+def test_bootstrap_waits_for_loop_spread(square):
+    stamps, gt, odom = square
+    cfg = PoseGraphConfig(loop_sigma=2.0, loop_inlier_radius_m=6.0, online_min_loops=5,
+                          online_min_span_m=30.0)
+    og = OnlinePoseGraph(cfg)
+    for i in range(60):
+        og.add_keyframe(stamps[i], odom[i])
+    # five loops on keyframes 0..8 (8 m of path): enough loops, too little spread
+    for i in range(0, 10, 2):
+        og.add_loop(LoopCandidate(stamps[i], i, i, *gt[i, :3, 3]))
+    assert not og.bootstrapped
+    og.add_loop(LoopCandidate(stamps[45], 45, 45, *gt[45, :3, 3]))  # 45 m of path away
+    assert og.bootstrapped and sum(r.status == 1 for r in og.loops) == 6
