@@ -198,14 +198,20 @@ def _write_blob(directory: Path, fname: str, data: bytes) -> dict[str, Any]:
     return {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
 
 
-def _read_checked(path: Path, entry: Mapping[str, Any], verify: bool) -> bytearray:
-    """Read a whole file into a writable buffer, checking its size and (optionally) sha256."""
+def _check_size(path: Path, entry: Mapping[str, Any]) -> int:
+    """The file's size, which must be the manifest's; raises IntegrityError otherwise."""
     try:
         size = path.stat().st_size
     except OSError as exc:
         raise IntegrityError(f"{path}: missing ({exc.strerror})") from None
     if size != entry["bytes"]:
         raise IntegrityError(f"{path}: {size} bytes, manifest says {entry['bytes']}")
+    return size
+
+
+def _read_checked(path: Path, entry: Mapping[str, Any], verify: bool) -> bytearray:
+    """Read a whole file into a writable buffer, checking its size and (optionally) sha256."""
+    size = _check_size(path, entry)
     buf = bytearray(size)
     with open(path, "rb") as fh:
         if fh.readinto(buf) != size:
@@ -221,12 +227,7 @@ def _read_checked(path: Path, entry: Mapping[str, Any], verify: bool) -> bytearr
 
 def _check_file(path: Path, entry: Mapping[str, Any], verify: bool) -> None:
     """Check a file's size and (optionally) sha256 by streaming it."""
-    try:
-        size = path.stat().st_size
-    except OSError as exc:
-        raise IntegrityError(f"{path}: missing ({exc.strerror})") from None
-    if size != entry["bytes"]:
-        raise IntegrityError(f"{path}: {size} bytes, manifest says {entry['bytes']}")
+    _check_size(path, entry)
     if verify:
         sha = hashlib.sha256()
         with open(path, "rb") as fh:
