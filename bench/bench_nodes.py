@@ -1,7 +1,8 @@
 """Node-suite speed: per-node latency at 10 Hz, end-to-end latency, highest sustained rate.
 
-The four nodes run in one process on a multi-threaded executor (the in-process launcher's
-set-up) with the shipped light model (``model.inference`` auto: the fastest path within
+The four nodes run in one process, spun as the in-process launcher spins them (its default
+``per_node`` set-up: a single-threaded executor per node, each in its own thread), with the
+shipped light model (``model.inference`` auto: the fastest path within
 tolerance) and a 1000-entry database built by it. A publisher replays a synthetic street
 drive at ``speed`` (10 m/s): 64 x 1024 scans (the z-buffered returns of a street of random
 buildings, ~45k points, 0.5 MB) plus odometry at the same stamps; keyframes every 1 m,
@@ -16,7 +17,11 @@ Reported:
   ``lc2/odom_corrected`` after that (``corrected_odom_ms``; includes waiting for the next
   odometry message, up to one period);
 * ``sustained``: for each tried scan rate, whether every scan was received and every query
-  went through the whole pipeline; ``max_sustained_hz`` is the highest rate that did.
+  went through the whole pipeline; ``max_sustained_hz`` is the highest rate that did;
+* ``executors``: ``latency_10hz`` and ``e2e_10hz`` of the other set-ups (``single``: one
+  single-threaded executor; ``multi``: rclpy's multi-threaded executor), same drive.
+
+The probe (publisher and collector) spins on an executor of its own in the same process.
 """
 
 from __future__ import annotations
@@ -107,24 +112,24 @@ def _setup(root: Path) -> Path:
 class _Rig:
     """The four nodes plus a probe node, spun by a background multi-threaded executor."""
 
-    def __init__(self, params: Path) -> None:
+    def __init__(self, params: Path, executor: str) -> None:
         import rclpy
         from nav_msgs.msg import Odometry
         from rclpy.context import Context
-        from rclpy.executors import MultiThreadedExecutor
         from rclpy.node import Node
         from sensor_msgs.msg import Image, PointCloud2
         from visualization_msgs.msg import MarkerArray
 
-        from lc2_ros.launcher import create_nodes, ros_arguments
+        from lc2_ros.launcher import NodeSpinner, create_nodes, ros_arguments
 
         self.ctx = Context()
         rclpy.init(args=["bench", *ros_arguments(params)], context=self.ctx)
         self.nodes = {n.get_name(): n for n in create_nodes(self.ctx)}
         self.probe = Node("bench_probe", context=self.ctx)
-        self.executor = MultiThreadedExecutor(num_threads=6, context=self.ctx)
-        for node in [*self.nodes.values(), self.probe]:
-            self.executor.add_node(node)
+        # the probe (publisher and collector) always spins on its own executor, so the
+        # nodes' set-up is the launcher's
+        self.spinner = NodeSpinner(list(self.nodes.values()), self.ctx, executor)
+        self.probe_spinner = NodeSpinner([self.probe], self.ctx, "single")
         self.lock = threading.Lock()
         self.loops: dict[int, float] = {}
         self.corrected: list[tuple[float, int]] = []
@@ -137,8 +142,8 @@ class _Rig:
         self.probe.create_subscription(Image, "lc2/range_image", lambda m: None, qos)
         self.pub_pc = self.probe.create_publisher(PointCloud2, "points", qos)
         self.pub_od = self.probe.create_publisher(Odometry, "odom", qos)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
+        self.spinner.start()
+        self.probe_spinner.start()
         end = time.monotonic() + 10
         while time.monotonic() < end and (self.pub_pc.get_subscription_count() < 1
                                           or self.pub_od.get_subscription_count() < 2):
@@ -179,7 +184,8 @@ class _Rig:
         return sent
 
     def close(self) -> None:
-        self.executor.shutdown(timeout_sec=2.0)
+        self.spinner.shutdown(timeout_sec=2.0)
+        self.probe_spinner.shutdown(timeout_sec=2.0)
         for node in self.nodes.values():
             node.destroy_node()
         self.probe.destroy_node()
@@ -192,57 +198,74 @@ def _reset_stats(rig: _Rig) -> None:
 
 
 def run(rates: tuple[float, ...] = (10.0, 20.0, 40.0, 80.0), seconds: float = 8.0,
-        speed: float = 10.0) -> dict[str, Any]:
-    """Latency at 10 Hz and the highest sustained scan rate (see the module docstring)."""
+        speed: float = 10.0, compare: tuple[str, ...] = ("single", "multi")) -> dict[str, Any]:
+    """Latency at 10 Hz and the highest sustained scan rate with the launcher's default
+    executor set-up, plus the 10 Hz latencies of the ``compare`` set-ups (see the module
+    docstring)."""
+    from lc2_ros.launcher import EXECUTORS
+
     world = _street()
-    results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         params = _setup(Path(tmp))
-        t_setup = time.perf_counter()
-        rig = _Rig(params)
-        results["startup_s"] = round(time.perf_counter() - t_setup, 2)
-        enc = rig.nodes["encoder_node"].stage.model.range_encoder
-        # the path 'auto' picked at warm-up (the encoder keeps it per batch shape)
-        results["inference_path"] = next(iter(enc._paths.values()), enc.inference)
-        try:
-            sustained = {}
-            t0 = 10_000 * S
-            for rate in rates:
-                n = int(rate * seconds)
-                step = speed / rate  # the same speed at every rate: queries at speed / 5 m
-                drive = [yaw_matrix(0.0, (5.0 + i * step, 1.0, 1.8)) for i in range(n)]
-                scans = _scans(world, drive)
-                _reset_stats(rig)
-                before = {k: dict(v.diag.snapshot()["inputs"]) for k, v in rig.nodes.items()}
-                before_drops = {k: dict(v.diag.snapshot()["drops"])
-                                for k, v in rig.nodes.items()}
-                cand_before = len(rig.candidates)
-                sent = rig.drive(scans, drive, rate, t0)
-                time.sleep(3.0)
-                ri = rig.nodes["range_image_node"]
-                got = ri.diag.snapshot()["inputs"].get("points", 0) - before[
-                    "range_image_node"].get("points", 0)
-                queries = len({int(np.floor(i * step / 5.0 + 1e-9)) for i in range(n)})
-                through = len(rig.candidates) - cand_before
-                drops = {k: {r: c - before_drops[k].get(r, 0)
-                             for r, c in v.diag.snapshot()["drops"].items()
-                             if c > before_drops[k].get(r, 0)}
-                         for k, v in rig.nodes.items()}
-                sustained[str(rate)] = {"scans": n, "received": got, "queries": queries,
-                                        "candidates": through,
-                                        "drops": {k: v for k, v in drops.items() if v},
-                                        "ok": bool(got == n and through == queries)}
-                if rate == 10.0:
-                    results["latency_10hz"] = {
-                        name: node.diag.snapshot()["latency_ms"]
-                        for name, node in rig.nodes.items()}
-                    results["e2e_10hz"] = _e2e(rig, sent)
-                t0 += int((n + 100) * S)
-            results["sustained"] = sustained
-            ok = [float(r) for r, v in sustained.items() if v["ok"]]
-            results["max_sustained_hz"] = max(ok) if ok else 0.0
-        finally:
-            rig.close()
+        results = {"executor": EXECUTORS[0],
+                   **_run_rig(params, world, EXECUTORS[0], rates, seconds, speed)}
+        results["executors"] = {
+            name: {k: v for k, v in _run_rig(params, world, name, (10.0,), seconds,
+                                                speed).items()
+                   if k in ("latency_10hz", "e2e_10hz")}
+            for name in compare}
+    return results
+
+
+def _run_rig(params: Path, world: np.ndarray, executor: str, rates: tuple[float, ...],
+             seconds: float, speed: float) -> dict[str, Any]:
+    """One rig (the four nodes on ``executor``) driven at each of ``rates``."""
+    results: dict[str, Any] = {}
+    t_setup = time.perf_counter()
+    rig = _Rig(params, executor)
+    results["startup_s"] = round(time.perf_counter() - t_setup, 2)
+    enc = rig.nodes["encoder_node"].stage.model.range_encoder
+    # the path 'auto' picked at warm-up (the encoder keeps it per batch shape)
+    results["inference_path"] = next(iter(enc._paths.values()), enc.inference)
+    try:
+        sustained = {}
+        t0 = 10_000 * S
+        for rate in rates:
+            n = int(rate * seconds)
+            step = speed / rate  # the same speed at every rate: queries at speed / 5 m
+            drive = [yaw_matrix(0.0, (5.0 + i * step, 1.0, 1.8)) for i in range(n)]
+            scans = _scans(world, drive)
+            _reset_stats(rig)
+            before = {k: dict(v.diag.snapshot()["inputs"]) for k, v in rig.nodes.items()}
+            before_drops = {k: dict(v.diag.snapshot()["drops"])
+                            for k, v in rig.nodes.items()}
+            cand_before = len(rig.candidates)
+            sent = rig.drive(scans, drive, rate, t0)
+            time.sleep(3.0)
+            ri = rig.nodes["range_image_node"]
+            got = ri.diag.snapshot()["inputs"].get("points", 0) - before[
+                "range_image_node"].get("points", 0)
+            queries = len({int(np.floor(i * step / 5.0 + 1e-9)) for i in range(n)})
+            through = len(rig.candidates) - cand_before
+            drops = {k: {r: c - before_drops[k].get(r, 0)
+                         for r, c in v.diag.snapshot()["drops"].items()
+                         if c > before_drops[k].get(r, 0)}
+                     for k, v in rig.nodes.items()}
+            sustained[str(rate)] = {"scans": n, "received": got, "queries": queries,
+                                    "candidates": through,
+                                    "drops": {k: v for k, v in drops.items() if v},
+                                    "ok": bool(got == n and through == queries)}
+            if rate == 10.0:
+                results["latency_10hz"] = {
+                    name: node.diag.snapshot()["latency_ms"]
+                    for name, node in rig.nodes.items()}
+                results["e2e_10hz"] = _e2e(rig, sent)
+            t0 += int((n + 100) * S)
+        results["sustained"] = sustained
+        ok = [float(r) for r, v in sustained.items() if v["ok"]]
+        results["max_sustained_hz"] = max(ok) if ok else 0.0
+    finally:
+        rig.close()
     return results
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from lc2_ros.launcher import EXECUTORS
+
 __all__ = ["add_parser", "run"]
 
 
@@ -12,7 +14,7 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
     p = sub.add_parser(name, help="run range_image, encoder, retrieval and pose_graph nodes",
                        description="Start the lc2 node suite. Ctrl-C or SIGTERM stops it.")
     p.add_argument("--processes", action="store_true",
-                   help="one process per node (default: all in one process, multi-threaded)")
+                   help="one process per node (default: all in one process)")
     p.add_argument("--params-file", metavar="F",
                    help="ROS parameters file (default: the shipped config/lc2.yaml)")
     p.add_argument("--remap", action="append", default=[], metavar="FROM:=TO",
@@ -21,8 +23,12 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
     p.add_argument("--ros-arg", action="append", default=[], metavar="ARG", dest="ros_args",
                    help="extra --ros-args argument (repeatable), e.g. --ros-arg=-p "
                         "--ros-arg=use_sim_time:=true")
+    p.add_argument("--executor", choices=EXECUTORS, default=EXECUTORS[0],
+                   help="one-process mode: per_node = a single-threaded executor per node, "
+                        "each in its own thread (default, the fastest measured); single = "
+                        "one for all; multi = one multi-threaded executor")
     p.add_argument("--threads", type=int, default=4,
-                   help="executor threads in one-process mode (default 4)")
+                   help="worker threads of --executor multi (default 4)")
     p.set_defaults(func=run)
 
 
@@ -32,4 +38,5 @@ def run(args: argparse.Namespace) -> int:
 
     if args.processes:
         return run_processes(args.params_file, args.remap, args.ros_args)
-    return run_in_process(args.params_file, args.remap, args.ros_args, threads=args.threads)
+    return run_in_process(args.params_file, args.remap, args.ros_args, executor=args.executor,
+                          threads=args.threads)

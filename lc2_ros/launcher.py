@@ -2,9 +2,10 @@
 
 Two modes, the same nodes, parameters and remaps:
 
-* in one process (default): every node in one rclpy context on a
-  :class:`~rclpy.executors.MultiThreadedExecutor`. Messages between the nodes still go
-  through the middleware, but without crossing processes (cheapest latency).
+* in one process (default): every node in one rclpy context, spun by a
+  :class:`NodeSpinner` (``--executor``: one single-threaded executor per node, each in its
+  own thread, by default). Messages between the nodes still go through the middleware, but
+  without crossing processes (cheapest latency).
 * ``processes``: one Python process per node (``python -m lc2_ros.<node>``), for isolation.
   The children run in their own session and get SIGTERM when the launcher dies
   (``PR_SET_PDEATHSIG``), so none is left behind even if the launcher is killed.
@@ -29,6 +30,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -37,7 +39,8 @@ from typing import Any
 from lc2_core.config import default_config_path
 from lc2_core.errors import ConfigError, Lc2Error
 
-__all__ = ["NODES", "create_nodes", "ros_arguments", "run_in_process", "run_processes"]
+__all__ = ["EXECUTORS", "NODES", "NodeSpinner", "create_nodes", "ros_arguments",
+           "run_in_process", "run_processes"]
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +53,9 @@ NODES: dict[str, str] = {
 }
 
 _PR_SET_PDEATHSIG = 1
+
+#: in-process executor set-ups (:class:`NodeSpinner`), the measured fastest first.
+EXECUTORS = ("per_node", "single", "multi")
 
 
 def ros_arguments(params_file: str | Path | None = None, remaps: Sequence[str] = (),
@@ -92,31 +98,109 @@ def create_nodes(context: Any, names: Sequence[str] | None = None) -> list[Any]:
     return nodes
 
 
+class NodeSpinner:
+    """Spins nodes of one context in this process, the way ``executor`` says.
+
+    * ``per_node``: one :class:`~rclpy.executors.SingleThreadedExecutor` per node, each in a
+      thread of its own: a node's slow callback (a pose-graph re-solve) delays only that
+      node, and each executor's wait set holds one node's entities;
+    * ``single``: one single-threaded executor for all nodes (fully serial);
+    * ``multi``: one :class:`~rclpy.executors.MultiThreadedExecutor` with ``threads``
+      workers. On 2 cores its thread pool fought the callbacks for the GIL: scan -> loop
+      p50 1.7-6 s at 10 Hz against 31 ms single-threaded (``make bench``, nodes), so it is
+      kept only for comparison.
+
+    Raises:
+        ValueError: an unknown ``executor``.
+    """
+
+    def __init__(self, nodes: Sequence[Any], context: Any, executor: str = "per_node",
+                 threads: int = 4) -> None:
+        from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+
+        if executor not in EXECUTORS:
+            raise ValueError(f"executor {executor!r} is not one of {', '.join(EXECUTORS)}")
+        self.context = context
+        if executor == "per_node":
+            groups = [[node] for node in nodes]
+            self.executors = [SingleThreadedExecutor(context=context) for _ in groups]
+        else:
+            groups = [list(nodes)]
+            self.executors = [MultiThreadedExecutor(num_threads=threads, context=context)
+                              if executor == "multi" else
+                              SingleThreadedExecutor(context=context)]
+        for ex, group in zip(self.executors, groups, strict=True):
+            for node in group:
+                ex.add_node(node)
+        self.threads: list[threading.Thread] = []
+        self.error: BaseException | None = None
+
+    def _spin(self, executor: Any) -> None:
+        from rclpy.executors import ExternalShutdownException, ShutdownException
+
+        try:
+            executor.spin()
+        except (ExternalShutdownException, ShutdownException, KeyboardInterrupt):
+            pass
+        except BaseException as exc:  # re-raised by spin() in the caller's thread
+            self.error = exc
+
+    def start(self) -> None:
+        """Spin every executor in a daemon thread of its own and return."""
+        for ex in self.executors:
+            thread = threading.Thread(target=self._spin, args=(ex,), daemon=True,
+                                      name=f"lc2-spin-{len(self.threads)}")
+            thread.start()
+            self.threads.append(thread)
+
+    def spin(self) -> None:
+        """Spin until the context shuts down (Ctrl-C / SIGTERM) or an executor fails.
+
+        Raises:
+            Exception: what an executor's callback raised out of ``spin``.
+        """
+        self.start()
+        while self.context.ok() and all(t.is_alive() for t in self.threads):
+            time.sleep(0.05)
+        if self.error is not None:
+            raise self.error
+
+    def shutdown(self, timeout_sec: float = 2.0) -> None:
+        """Stop the executors and wait for their threads."""
+        for ex in self.executors:
+            ex.shutdown(timeout_sec=timeout_sec)
+        for thread in self.threads:
+            thread.join(timeout_sec)
+
+
 def run_in_process(params_file: str | Path | None = None, remaps: Sequence[str] = (),
-                   extra: Sequence[str] = (), threads: int = 4) -> int:
-    """All four nodes in this process on a multi-threaded executor, until Ctrl-C / SIGTERM.
+                   extra: Sequence[str] = (), executor: str = "per_node",
+                   threads: int = 4) -> int:
+    """All four nodes in this process (:class:`NodeSpinner`), until Ctrl-C / SIGTERM.
 
     Returns:
         0 after a clean stop, 1 when a node could not start.
     """
     import rclpy
     from rclpy.context import Context
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     from rclpy.signals import SignalHandlerOptions
 
+    if executor not in EXECUTORS:
+        raise ConfigError(f"executor {executor!r} is not one of {', '.join(EXECUTORS)}")
     args = ros_arguments(params_file, remaps, extra)
     context = Context()
     rclpy.init(args=["lc2-launch", *args], context=context,
                signal_handler_options=SignalHandlerOptions.ALL)
     nodes: list[Any] = []
-    executor = MultiThreadedExecutor(num_threads=threads, context=context)
+    spinner: NodeSpinner | None = None
     try:
         nodes = create_nodes(context)
-        for node in nodes:
-            executor.add_node(node)
+        spinner = NodeSpinner(nodes, context, executor, threads)
         rclpy.logging.get_logger("lc2.launch").info(
-            f"running {', '.join(n.get_name() for n in nodes)} in one process")
-        executor.spin()
+            f"running {', '.join(n.get_name() for n in nodes)} in one process "
+            f"(executor {executor})")
+        spinner.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Lc2Error as exc:
@@ -128,7 +212,8 @@ def run_in_process(params_file: str | Path | None = None, remaps: Sequence[str] 
         # Ctrl-C / SIGTERM during start-up shut the context down under a node being built
         rclpy.logging.get_logger("lc2.launch").info("interrupted while starting")
     finally:
-        executor.shutdown(timeout_sec=2.0)
+        if spinner is not None:
+            spinner.shutdown(timeout_sec=2.0)
         for node in nodes:
             node.close()
             node.destroy_node()

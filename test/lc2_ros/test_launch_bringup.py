@@ -71,11 +71,14 @@ def _wait_nodes(ros: Any, proc: subprocess.Popen[str], names: set[str], timeout:
 
 
 @pytest.mark.parametrize(("mode", "sig"), [("processes", signal.SIGINT),
-                                           ("one_process", signal.SIGTERM)])
+                                           ("per_node", signal.SIGTERM),
+                                           ("per_node", signal.SIGINT),
+                                           ("single", signal.SIGTERM),
+                                           ("multi", signal.SIGINT)])
 def test_launch_comes_up_and_stops_cleanly(ros: Any, tmp_path: Path, tiny_model_dir: Path,
                                            tiny_database: Path, mode: str, sig: int) -> None:
     params = _params_file(tmp_path, tiny_model_dir, tiny_database)
-    extra = ["--processes"] if mode == "processes" else []
+    extra = ["--processes"] if mode == "processes" else ["--executor", mode]
     proc = _launch(params, *extra, "--remap", "points:=lidar/points",
                    "--ros-arg=-r", f"--ros-arg=__ns:={ros.ns}")
     try:
@@ -111,6 +114,13 @@ def test_launch_with_a_bad_parameter_fails_with_one_line(tmp_path: Path, tiny_mo
     assert proc.returncode == 1
     assert "nodes.qos_depth: -3 is out of range (must be >= 1)" in out
     assert "Traceback" not in out
+
+
+def test_node_spinner_refuses_an_unknown_executor(rclpy_context: Any) -> None:
+    from lc2_ros.launcher import NodeSpinner
+
+    with pytest.raises(ValueError, match="'threaded' is not one of per_node, single, multi"):
+        NodeSpinner([], rclpy_context, "threaded")
 
 
 def test_ros_arguments_validate() -> None:
