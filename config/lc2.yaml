@@ -65,6 +65,7 @@
       stamp_tolerance_s: 0.05  # A scan or loop candidate belongs to the keyframe within this time of its stamp. [> 0.0]
     pose_graph:  # GTSAM pose graph and loop rejection (paper section III-D).
       odom_sigma: 0.1  # Odometry between-factor sigma (variance 1e-2, the paper's). [> 0.0]
+      odom_rot_sigma: 0.0  # Rotation sigma (rad) of the odometry factors when it differs from the translation's; 0 = odom_sigma for both (the paper's isotropic 1e-2). [>= 0.0]
       loop_sigma: 100.0  # Loop-factor sigma (variance 1e4, the paper's). [> 0.0]
       geotag_sigma: 0.1  # Prior sigma tying geotag variables to their geotags. [> 0.0]
       loop_position_only: true  # Loops constrain position only (no geotag heading).

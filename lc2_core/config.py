@@ -191,6 +191,9 @@ class PoseGraphConfig:
 
     odom_sigma: float = _p(0.1, "Odometry between-factor sigma (variance 1e-2, the paper's).",
                            gt=0.0)
+    odom_rot_sigma: float = _p(0.0, "Rotation sigma (rad) of the odometry factors when it "
+                               "differs from the translation's; 0 = odom_sigma for both (the "
+                               "paper's isotropic 1e-2).", ge=0.0)
     loop_sigma: float = _p(100.0, "Loop-factor sigma (variance 1e4, the paper's).", gt=0.0)
     geotag_sigma: float = _p(0.1, "Prior sigma tying geotag variables to their geotags.",
                              gt=0.0)

@@ -75,6 +75,7 @@ __all__ = [
     "geotag_key",
     "keyframe_key",
     "loop_factor",
+    "odometry_noise",
     "optimize",
     "solve",
     "studentized_d2",
@@ -94,6 +95,14 @@ METHODS = ("information", "gnc", "pcm", "none")
 def keyframe_key(i: int) -> int:
     """GTSAM key of keyframe ``i``."""
     return gtsam.symbol("x", int(i))
+
+
+def odometry_noise(cfg: PoseGraphConfig) -> gtsam.noiseModel.Base:
+    """Noise of an odometry between-factor: ``odom_sigma`` on translation (m) and
+    ``odom_rot_sigma`` (or ``odom_sigma`` when it is 0) on rotation (rad), GTSAM's Pose3
+    tangent order (rotation first)."""
+    rot = cfg.odom_rot_sigma or cfg.odom_sigma
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([rot] * 3 + [cfg.odom_sigma] * 3))
 
 
 def geotag_key(j: int) -> int:
@@ -470,7 +479,7 @@ def build_geotag_graph(odom_poses: np.ndarray, loops: list[GeotagLoop], cfg: Pos
     anchor = gtsam.noiseModel.Diagonal.Sigmas(np.array([cfg.anchor_rot_sigma] * 3
                                                        + [cfg.anchor_sigma_m] * 3))
     odometry.add(gtsam.PriorFactorPose3(keys[0], gtsam.Pose3(init_poses[0]), anchor))
-    odo = gtsam.noiseModel.Isotropic.Sigma(6, cfg.odom_sigma)
+    odo = odometry_noise(cfg)
     rel = se3_inverse(odom[:-1]) @ odom[1:]
     for i in range(n - 1):
         odometry.add(gtsam.BetweenFactorPose3(keys[i], keys[i + 1], gtsam.Pose3(rel[i]), odo))

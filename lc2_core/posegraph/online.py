@@ -60,6 +60,7 @@ from lc2_core.posegraph.graph import (
     geotag_key,
     keyframe_key,
     loop_factor,
+    odometry_noise,
     solve,
     studentized_d2,
 )
@@ -177,7 +178,7 @@ class OnlinePoseGraph:
             prev = self._isam.calculateEstimatePose3(keyframe_key(k - 1)).matrix()
             factors.add(gtsam.BetweenFactorPose3(
                 keyframe_key(k - 1), keyframe_key(k), gtsam.Pose3(rel),
-                gtsam.noiseModel.Isotropic.Sigma(6, self.cfg.odom_sigma)))
+                odometry_noise(self.cfg)))
             values.insert(keyframe_key(k), gtsam.Pose3(prev @ rel))
         self._stamps.append(float(stamp))
         self._odom.append(pose)
@@ -392,7 +393,7 @@ class OnlinePoseGraph:
         factors = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         factors.add(self._anchor_factor())
-        noise = gtsam.noiseModel.Isotropic.Sigma(6, self.cfg.odom_sigma)
+        noise = odometry_noise(self.cfg)
         for i, pose in enumerate(estimate):
             values.insert(keyframe_key(i), gtsam.Pose3(pose))
             if i:

@@ -18,13 +18,24 @@ from lc2_core.posegraph import (
     solve,
 )
 
-# The paper's covariances (odometry 1e-2, loop 1e4), and a stiffer odometry with tighter
-# loops; both with the start pose known (tight anchor).
+# The paper's covariances (odometry 1e-2, loop 1e4), a stiffer odometry with tighter loops,
+# and odometry stiffer in rotation than in translation; all with the start pose known
+# (tight anchor).
 CONFIGS = {
     "paper": PoseGraphConfig(anchor_sigma_m=0.01, anchor_rot_sigma=0.001),
     "tight": PoseGraphConfig(odom_sigma=0.01, loop_sigma=1.0, loop_inlier_radius_m=5.0,
                              anchor_sigma_m=0.01, anchor_rot_sigma=0.001),
+    "stiff_rotation": PoseGraphConfig(odom_rot_sigma=0.01, loop_sigma=10.0,
+                                      anchor_sigma_m=0.01, anchor_rot_sigma=0.001),
 }
+
+
+def test_odometry_noise_sigmas() -> None:
+    from lc2_core.posegraph.graph import odometry_noise
+
+    np.testing.assert_allclose(odometry_noise(PoseGraphConfig()).sigmas(), [0.1] * 6)
+    np.testing.assert_allclose(odometry_noise(PoseGraphConfig(odom_rot_sigma=0.01)).sigmas(),
+                               [0.01] * 3 + [0.1] * 3)
 
 
 def _loops(gt: np.ndarray) -> list[GeotagLoop]:
