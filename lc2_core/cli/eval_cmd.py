@@ -80,5 +80,10 @@ def run_recall(args: argparse.Namespace) -> int:
         for name, res in bench.results[th].items():
             print(f"{name:<22}{th:>5g}{res.top1:>7.3f}{res.top5:>7.3f}{res.top1pct:>7.3f}"
                   f"{res.n_queries:>9d}{res.n_without_gt:>7d}")
+    for direction, res_by in bench.by_direction.get(float(args.threshold), {}).items():
+        res = res_by["3D-2D"]
+        print(f"3D-2D, {direction}-direction queries (heading against the nearest "
+              f"database place's, {args.threshold:g} m): top1 {res.top1:.3f}, "
+              f"top1% {res.top1pct:.3f}, {res.n_queries} queries")
     print(f"lc2 eval recall: metrics in {args.json}, plots in {plots}")
     return 0

@@ -32,7 +32,7 @@ from lc2_core.model.encoder import LC2Model
 from lc2_core.model.errors import EvaluationError
 from lc2_core.train.data import Places, load_places
 
-__all__ = ["SCENARIOS", "Benchmark", "run_benchmark", "scenario_distances"]
+__all__ = ["SCENARIOS", "Benchmark", "direction_masks", "run_benchmark", "scenario_distances"]
 
 log = logging.getLogger(__name__)
 #: scenario -> (query modality, database modality)
@@ -50,6 +50,9 @@ class Benchmark:
         results: threshold (m) -> scenario -> :class:`RecallResult` (the four scenarios
             plus ``"3D-3D Scan Context"`` when the baseline ran).
         model_name, model_sha256: which encoders made the descriptors.
+        by_direction: threshold -> ``"same"`` / ``"opposite"`` -> scenario -> result, the
+            four scenarios over the queries driven the database's way and against it
+            (:func:`direction_masks`); a subset without queries is left out.
     """
 
     db_session: str
@@ -57,6 +60,7 @@ class Benchmark:
     results: dict[float, dict[str, RecallResult]]
     model_name: str
     model_sha256: dict[str, str]
+    by_direction: dict[float, dict[str, dict[str, RecallResult]]]
 
     def to_json(self, threshold_m: float) -> dict[str, Any]:
         """The ``--json`` document: ``{"db_session", "query_session", "threshold_m",
@@ -67,7 +71,9 @@ class Benchmark:
             res = self.results[th]
             return {"scenarios": {k: res[k].summary() for k in SCENARIOS},
                     "baselines": {k: v.summary() for k, v in res.items()
-                                  if k not in SCENARIOS}}
+                                  if k not in SCENARIOS},
+                    "by_direction": {d: {k: v.summary() for k, v in r.items()}
+                                     for d, r in self.by_direction.get(th, {}).items()}}
 
         if threshold_m not in self.results:
             raise EvaluationError(f"no results at {threshold_m} m; have "
@@ -75,9 +81,24 @@ class Benchmark:
         main = block(threshold_m)
         return {"db_session": self.db_session, "query_session": self.query_session,
                 "threshold_m": threshold_m, "scenarios": main["scenarios"],
-                "baselines": main["baselines"], "model": {"name": self.model_name,
+                "baselines": main["baselines"], "by_direction": main["by_direction"],
+                "model": {"name": self.model_name,
                                                           "sha256": self.model_sha256},
                 "by_threshold": {f"{th:g}": block(th) for th in sorted(self.results)}}
+
+
+def direction_masks(query: Places, database: Places) -> dict[str, np.ndarray]:
+    """Which queries were driven the database session's way.
+
+    A query is ``"same"`` when its LiDAR heading is within 90 deg of the heading of the
+    nearest database place (ground truth), else ``"opposite"``: a place seen from the
+    other direction (and the other lane) looks different to both sensors, so the two are
+    reported apart.
+    """
+    d = np.linalg.norm(query.lidar_xy[:, None, :] - database.lidar_xy[None, :, :], axis=-1)
+    diff = np.angle(np.exp(1j * (query.lidar_yaw - database.lidar_yaw[d.argmin(1)])))
+    same = np.abs(diff) < np.pi / 2
+    return {"same": same, "opposite": ~same}
 
 
 def _views(model: LC2Model, places: Places, batch: int) -> dict[str, tuple[np.ndarray,
@@ -150,8 +171,15 @@ def run_benchmark(ds: Dataset, model: LC2Model, db_session: str, query_session: 
                                          _scan_contexts(ds, db_session, db))
     dists = {name: scenario_distances(qv[qm][0], dbv[dm][0], qm, dm)
              for name, (qm, dm) in SCENARIOS.items()}
+    masks = {k: m for k, m in direction_masks(q, db).items() if m.any()}
     results: dict[float, dict[str, RecallResult]] = {}
+    by_direction: dict[float, dict[str, dict[str, RecallResult]]] = {}
     for th in thresholds_m:
+        by_direction[float(th)] = {
+            d: {name: recall_from_distances(dists[name][m], dbv[dm][1], qv[qm][1][m],
+                                            float(th), max_n)
+                for name, (qm, dm) in SCENARIOS.items()}
+            for d, m in masks.items()}
         res = {}
         for name, (qm, dm) in SCENARIOS.items():
             res[name] = recall_from_distances(dists[name], dbv[dm][1], qv[qm][1], float(th),
@@ -165,4 +193,4 @@ def run_benchmark(ds: Dataset, model: LC2Model, db_session: str, query_session: 
             plot_curves(res, path, f"{model.name}: database {db_session}, queries "
                         f"{query_session}, {th:g} m")
     sha = {m: model.encoder(m).weights_sha256 for m in ("range", "disparity")}
-    return Benchmark(db_session, query_session, results, model.name, sha)
+    return Benchmark(db_session, query_session, results, model.name, sha, by_direction)

@@ -156,6 +156,10 @@ def test_cli_train_then_eval_recall(tiny_town: Path, tmp_path: Path) -> None:
         assert {"top1", "top5", "top1pct", "n_queries"} <= set(sc)
         assert sc["n_queries"] == 24 and 0.0 <= sc["top1"] <= sc["top5"] <= 1.0
     assert set(doc["by_threshold"]) == {"10", "25"}
+    # the queries split by direction against the database: every query in one subset
+    split = doc["by_direction"]
+    assert set(split) <= {"same", "opposite"}
+    assert sum(r["3D-2D"]["n_queries"] for r in split.values()) == 24
     # the baseline needs no training: the tiny town's LiDAR scans repeat almost exactly
     assert doc["baselines"]["3D-3D Scan Context"]["top1"] > 0.8
     assert (tmp_path / "eval" / "recall_day2_night_25m.png").stat().st_size > 1000
