@@ -7,12 +7,18 @@ keyframe), a geotag loop every 5th keyframe (the query spacing) of which 30 % ar
 reported around 1k, 5k and 10k keyframes (the 500 keyframes before each). The batch
 information solve (LM, marginals, rejection rounds) runs on the first 1k and 5k keyframes
 and, warm-started from the online estimate, on all 10k.
+
+``garage``: the real ``parking-garage.g2o`` (``../shared/data/real``, when present) with
+30 % random false loop edges injected, rejected by PCM (the pairwise-consistency method;
+the information method's marginals do not scale to the near-dense graph the random edges
+make).
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from pathlib import Path
 from typing import Any
 
 import gtsam
@@ -25,6 +31,8 @@ from lc2_core.posegraph import (
     LoopCandidate,
     OnlinePoseGraph,
     build_geotag_graph,
+    inject_false_loops,
+    read_g2o,
     solve,
 )
 from lc2_core.posegraph.graph import keyframe_key
@@ -32,6 +40,9 @@ from lc2_core.posegraph.graph import keyframe_key
 __all__ = ["drive", "run"]
 
 log = logging.getLogger(__name__)
+
+GARAGE = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "pose_graphs" \
+    / "parking-garage.g2o"
 
 
 def drive(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, list[LoopCandidate],
@@ -68,8 +79,22 @@ def _stats(ms: np.ndarray) -> dict[str, float]:
             "max_ms": float(ms.max())}
 
 
+def garage(method: str = "pcm", false_ratio: float = 0.3) -> dict[str, Any]:
+    """Precision / recall of ``method`` on the full garage graph with injected false loops."""
+    cfg = PoseGraphConfig()
+    noisy, truth = inject_false_loops(read_g2o(GARAGE, cfg), false_ratio, seed=0)
+    t0 = time.perf_counter()
+    acc = solve(noisy, cfg, method).accepted
+    return {"method": method, "vertices": len(noisy.keyframe_keys), "loops": len(noisy.loops),
+            "false": int((~truth).sum()), "accepted": int(acc.sum()),
+            "precision": float((acc & truth).sum() / max(1, acc.sum())),
+            "recall": float((acc & truth).sum() / truth.sum()),
+            "seconds": time.perf_counter() - t0}
+
+
 def run(sizes: tuple[int, ...] = (1000, 5000, 10000), batch: bool = True) -> dict[str, Any]:
-    """Online per-keyframe cost and (``batch``) batch solve time at each size."""
+    """Online per-keyframe cost, (``batch``) batch solve time at each size, and the garage
+    graph's false-loop rejection."""
     cfg = PoseGraphConfig()
     n = max(sizes)
     gt, odom, cands, truth = drive(n)
@@ -86,7 +111,8 @@ def run(sizes: tuple[int, ...] = (1000, 5000, 10000), batch: bool = True) -> dic
         if (i + 1) % 1000 == 0:
             log.info("online: %d keyframes, median %.2f ms over the last 1000", i + 1,
                      float(np.median(per_kf[i - 999:i + 1])))
-    out: dict[str, Any] = {"keyframes": n, "loops": len(cands),
+    out: dict[str, Any] = {"garage": garage() if GARAGE.is_file() else None,
+                           "keyframes": n, "loops": len(cands),
                            "false_fraction": float(1 - truth.mean())}
     status = np.array([r.status == 1 for r in og.loops])
     out["online_precision"] = float((status & truth).sum() / max(1, status.sum()))

@@ -724,10 +724,16 @@ def _pcm_adjacency(lg: LoopGraph, cfg: PoseGraphConfig) -> np.ndarray:
 
 
 def _max_clique(adj: np.ndarray, starts: int = 64) -> np.ndarray:
-    """Greedy maximum clique (PCM's heuristic): grow cliques from high-degree vertices."""
+    """Greedy maximum clique (PCM's heuristic): grow cliques from high-degree vertices.
+
+    Each step adds the candidate with the most neighbours among the candidates; those
+    counts are kept up to date as candidates drop out, so one start costs O(n^2), not
+    O(n^3) (6.6k loops of the garage graph).
+    """
     n = len(adj)
     best = np.zeros(n, dtype=bool)
     deg = adj.sum(1)
+    cols = adj.astype(np.int32)
     for v in np.argsort(-deg, kind="stable")[:starts]:
         if deg[v] <= best.sum():
             break
@@ -735,12 +741,15 @@ def _max_clique(adj: np.ndarray, starts: int = 64) -> np.ndarray:
         clique[v] = True
         cand = adj[v].copy()
         cand[v] = False
+        within = cols[:, cand].sum(1)  # neighbours among the candidates, per vertex
         while cand.any():
             idx = np.flatnonzero(cand)
-            u = idx[int(np.argmax(adj[np.ix_(idx, idx)].sum(1)))]
+            u = idx[int(np.argmax(within[idx]))]
             clique[u] = True
-            cand &= adj[u]
-            cand[u] = False
+            keep = cand & adj[u]
+            keep[u] = False
+            within -= cols[:, cand & ~keep].sum(1)
+            cand = keep
         if clique.sum() > best.sum():
             best = clique
     return best

@@ -1,7 +1,8 @@
 """The real parking-garage pose graph: it loads, optimises, and survives 30 % false loops.
 
 The rejection test uses the first 300 vertices (103 real loops among them) to stay fast;
-the full graph's numbers are in the README (``bench/bench_posegraph.py``).
+the full graph's numbers (PCM: 6593 loops, 1978 false) are in the README
+(``bench/bench_posegraph.py``, ``garage``).
 """
 
 from __future__ import annotations
@@ -29,17 +30,19 @@ def test_garage_loads_and_optimises(garage):
     assert np.abs(res.poses[0] - start[0]).max() < 1e-3  # gauge held
 
 
-def test_garage_injected_false_loops_precision(garage):
+@pytest.mark.parametrize(("method", "reason"), [("information", "low_information"),
+                                              ("pcm", "pcm_inconsistent")])
+def test_garage_injected_false_loops_precision(garage, method, reason):
     cfg = PoseGraphConfig()
     sub = read_g2o(garage, cfg, max_vertices=300)
     noisy, truth = inject_false_loops(sub, 0.3, seed=0)
     assert len(noisy.loops) == 103 and truth.sum() == 72
-    res = solve(noisy, cfg, "information")
+    res = solve(noisy, cfg, method)
     acc = res.accepted
     assert (acc & truth).sum() / acc.sum() >= 0.9
     assert (acc & truth).sum() / truth.sum() >= 0.9
-    assert {d.reason for d, t in zip(res.decisions, truth, strict=True) if not t} == {
-        "low_information"}
+    # every rejection carries the method's reason (PCM keeps one false loop here)
+    assert {d.reason for d in res.decisions if not d.accepted} == {reason}
 
 
 def test_bad_g2o(tmp_path):
