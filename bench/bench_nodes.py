@@ -27,6 +27,10 @@ The probe (publisher and collector) spins on an executor of its own in the same 
 from __future__ import annotations
 
 import dataclasses
+import os
+import signal
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -39,29 +43,11 @@ from lc2_core.config import Config, render_yaml
 from lc2_core.geometry import yaw_matrix
 from lc2_core.projection import project
 from lc2_core.sensors import preset
+from lc2_core.sim.street import street_points
 
 __all__ = ["run"]
 
 S = 1_000_000_000
-
-
-def _street(seed: int = 0, length: float = 400.0) -> np.ndarray:
-    """Points on box buildings along a road in +x, plus the ground."""
-    rng = np.random.default_rng(seed)
-    parts, s = [], 0.0
-    while s < length:
-        for side in (-1, 1):
-            w, d, h = rng.uniform(2, 7), rng.uniform(2, 6), rng.uniform(2, 12)
-            cx, cy = s + rng.uniform(-1, 1), side * rng.uniform(7, 14)
-            n = int(40 * (w * h + d * h))
-            u, v, f = rng.random(n), rng.random(n) * h, rng.integers(0, 4, n)
-            x = np.where(f < 2, cx - w / 2 + u * w, np.where(f == 2, cx - w / 2, cx + w / 2))
-            y = np.where(f < 2, np.where(f == 0, cy - d / 2, cy + d / 2), cy - d / 2 + u * d)
-            parts.append(np.stack([x, y, v], 1))
-        s += rng.uniform(3, 6)
-    ground = np.stack([rng.uniform(-10, length + 10, 150000), rng.uniform(-15, 15, 150000),
-                       np.zeros(150000)], 1)
-    return np.concatenate([*parts, ground]).astype(np.float32)
 
 
 def _scans(world: np.ndarray, poses: list[np.ndarray]) -> list[np.ndarray]:
@@ -121,14 +107,27 @@ class _Rig:
         from visualization_msgs.msg import MarkerArray
 
         from lc2_ros.launcher import NodeSpinner, create_nodes, ros_arguments
+        from lc2_ros.watch import DiagnosticsWatcher
 
         self.ctx = Context()
-        rclpy.init(args=["bench", *ros_arguments(params)], context=self.ctx)
-        self.nodes = {n.get_name(): n for n in create_nodes(self.ctx)}
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.nodes: dict[str, Any] = {}
+        if executor == "processes":  # `lc2 launch --processes`: the nodes in four processes
+            ns = f"/lc2bench_{os.getpid()}"
+            rclpy.init(args=["bench", "--ros-args", "-r", f"__ns:={ns}"], context=self.ctx)
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "lc2_core.cli.main", "launch", "--processes",
+                 "--params-file", str(params), "--ros-arg=-r", f"--ros-arg=__ns:={ns}"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        else:
+            rclpy.init(args=["bench", *ros_arguments(params)], context=self.ctx)
+            self.nodes = {n.get_name(): n for n in create_nodes(self.ctx)}
         self.probe = Node("bench_probe", context=self.ctx)
+        self.watcher = DiagnosticsWatcher(self.probe)
         # the probe (publisher and collector) always spins on its own executor, so the
         # nodes' set-up is the launcher's
-        self.spinner = NodeSpinner(list(self.nodes.values()), self.ctx, executor)
+        self.spinner = NodeSpinner(list(self.nodes.values()), self.ctx, executor) \
+            if self.nodes else None
         self.probe_spinner = NodeSpinner([self.probe], self.ctx, "single")
         self.lock = threading.Lock()
         self.loops: dict[int, float] = {}
@@ -142,12 +141,33 @@ class _Rig:
         self.probe.create_subscription(Image, "lc2/range_image", lambda m: None, qos)
         self.pub_pc = self.probe.create_publisher(PointCloud2, "points", qos)
         self.pub_od = self.probe.create_publisher(Odometry, "odom", qos)
-        self.spinner.start()
+        if self.spinner is not None:
+            self.spinner.start()
         self.probe_spinner.start()
-        end = time.monotonic() + 10
+        end = time.monotonic() + (90 if self.proc else 10)
         while time.monotonic() < end and (self.pub_pc.get_subscription_count() < 1
-                                          or self.pub_od.get_subscription_count() < 2):
+                                          or self.pub_od.get_subscription_count() < 2
+                                          or len(self.watcher.latest) < 4):
             time.sleep(0.05)
+
+    def stats(self) -> dict[str, dict[str, Any]]:
+        """Per node: points received and the callback latency (ms) - from the node objects
+        in one process, from ``/diagnostics`` (last 200 calls) with processes."""
+        if self.nodes:
+            return {name: {"points": snap["inputs"].get("points", 0),
+                           "latency_ms": snap["latency_ms"], "drops": dict(snap["drops"])}
+                    for name, snap in ((n, node.diag.snapshot())
+                                       for n, node in self.nodes.items())}
+        time.sleep(1.5)  # one more diagnostics period
+        out = {}
+        for name, values in self.watcher.latest.items():
+            lat = {k: float(values[f"latency_ms.{k}"]) for k in ("p50", "p95", "max")
+                   if f"latency_ms.{k}" in values}
+            out[name.removeprefix("lc2/")] = {
+                "points": int(values.get("in.points.total", 0)), "latency_ms": lat,
+                "drops": {k.removeprefix("drop."): int(v) for k, v in values.items()
+                          if k.startswith("drop.") and v.isdigit()}}
+        return out
 
     def _on_loops(self, msg: Any) -> None:
         now = time.perf_counter()
@@ -184,10 +204,17 @@ class _Rig:
         return sent
 
     def close(self) -> None:
-        self.spinner.shutdown(timeout_sec=2.0)
+        if self.spinner is not None:
+            self.spinner.shutdown(timeout_sec=2.0)
         self.probe_spinner.shutdown(timeout_sec=2.0)
         for node in self.nodes.values():
             node.destroy_node()
+        if self.proc is not None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
         self.probe.destroy_node()
         self.ctx.try_shutdown()
 
@@ -204,7 +231,7 @@ def run(rates: tuple[float, ...] = (10.0, 20.0, 40.0, 80.0), seconds: float = 8.
     docstring)."""
     from lc2_ros.launcher import EXECUTORS
 
-    world = _street()
+    world = street_points(400.0, ground_points=150000)
     with tempfile.TemporaryDirectory() as tmp:
         params = _setup(Path(tmp))
         results = {"executor": EXECUTORS[0],
@@ -224,9 +251,10 @@ def _run_rig(params: Path, world: np.ndarray, executor: str, rates: tuple[float,
     t_setup = time.perf_counter()
     rig = _Rig(params, executor)
     results["startup_s"] = round(time.perf_counter() - t_setup, 2)
-    enc = rig.nodes["encoder_node"].stage.model.range_encoder
-    # the path 'auto' picked at warm-up (the encoder keeps it per batch shape)
-    results["inference_path"] = next(iter(enc._paths.values()), enc.inference)
+    if rig.nodes:
+        enc = rig.nodes["encoder_node"].stage.model.range_encoder
+        # the path 'auto' picked at warm-up (the encoder keeps it per batch shape)
+        results["inference_path"] = next(iter(enc._paths.values()), enc.inference)
     try:
         sustained = {}
         t0 = 10_000 * S
@@ -236,29 +264,23 @@ def _run_rig(params: Path, world: np.ndarray, executor: str, rates: tuple[float,
             drive = [yaw_matrix(0.0, (5.0 + i * step, 1.0, 1.8)) for i in range(n)]
             scans = _scans(world, drive)
             _reset_stats(rig)
-            before = {k: dict(v.diag.snapshot()["inputs"]) for k, v in rig.nodes.items()}
-            before_drops = {k: dict(v.diag.snapshot()["drops"])
-                            for k, v in rig.nodes.items()}
+            before = rig.stats()
             cand_before = len(rig.candidates)
             sent = rig.drive(scans, drive, rate, t0)
             time.sleep(3.0)
-            ri = rig.nodes["range_image_node"]
-            got = ri.diag.snapshot()["inputs"].get("points", 0) - before[
-                "range_image_node"].get("points", 0)
+            after = rig.stats()
+            got = after["range_image_node"]["points"] - before["range_image_node"]["points"]
             queries = len({int(np.floor(i * step / 5.0 + 1e-9)) for i in range(n)})
             through = len(rig.candidates) - cand_before
-            drops = {k: {r: c - before_drops[k].get(r, 0)
-                         for r, c in v.diag.snapshot()["drops"].items()
-                         if c > before_drops[k].get(r, 0)}
-                     for k, v in rig.nodes.items()}
+            drops = {k: {r: c - before[k]["drops"].get(r, 0) for r, c in v["drops"].items()
+                         if c > before[k]["drops"].get(r, 0)}
+                     for k, v in after.items()}
             sustained[str(rate)] = {"scans": n, "received": got, "queries": queries,
                                     "candidates": through,
                                     "drops": {k: v for k, v in drops.items() if v},
                                     "ok": bool(got == n and through == queries)}
             if rate == 10.0:
-                results["latency_10hz"] = {
-                    name: node.diag.snapshot()["latency_ms"]
-                    for name, node in rig.nodes.items()}
+                results["latency_10hz"] = {k: v["latency_ms"] for k, v in after.items()}
                 results["e2e_10hz"] = _e2e(rig, sent)
             t0 += int((n + 100) * S)
         results["sustained"] = sustained

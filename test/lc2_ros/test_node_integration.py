@@ -24,6 +24,7 @@ from sensor_msgs.msg import Image, PointCloud2
 
 from lc2_core.config import Config, ModelConfig, render_yaml
 from lc2_core.geometry import yaw_matrix
+from lc2_core.sim.street import street_points
 from lc2_ros.conversions import (
     array_to_cloud,
     make_header,
@@ -35,29 +36,6 @@ from lc2_ros.conversions import (
 S = 1_000_000_000
 T0 = 1_000 * S
 XYZ = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
-
-
-def _street(seed: int = 0, length: float = 170.0) -> np.ndarray:
-    """Points on box buildings and poles along a road in +x, plus the ground."""
-    rng = np.random.default_rng(seed)
-    parts, s = [], 0.0
-    while s < length:
-        for side in (-1, 1):
-            w, d, h = rng.uniform(2, 7), rng.uniform(2, 6), rng.uniform(2, 12)
-            cx, cy = s + rng.uniform(-1, 1), side * rng.uniform(7, 14)
-            n = int(40 * (w * h + d * h))
-            u, v, f = rng.random(n), rng.random(n) * h, rng.integers(0, 4, n)
-            x = np.where(f < 2, cx - w / 2 + u * w, np.where(f == 2, cx - w / 2, cx + w / 2))
-            y = np.where(f < 2, np.where(f == 0, cy - d / 2, cy + d / 2), cy - d / 2 + u * d)
-            parts.append(np.stack([x, y, v], 1))
-        if rng.random() < 0.5:
-            px, py = s + rng.uniform(0, 3), rng.choice([-1, 1]) * rng.uniform(5, 7)
-            a, z = rng.random(300) * 2 * np.pi, rng.random(300) * 6
-            parts.append(np.stack([px + 0.2 * np.cos(a), py + 0.2 * np.sin(a), z], 1))
-        s += rng.uniform(3, 6)
-    ground = np.stack([rng.uniform(-10, length + 10, 60000), rng.uniform(-15, 15, 60000),
-                       np.zeros(60000)], 1)
-    return np.concatenate([*parts, ground]).astype(np.float32)
 
 
 def _gt_pose(x: float, lateral: float) -> np.ndarray:
@@ -85,7 +63,7 @@ def street_setup(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     from lc2_core.model import build_model, save_model
     from lc2_core.pipeline import EncoderStage, RangeImageStage
 
-    world = _street()
+    world = street_points(170.0, poles=True)
     cfg = Config()
     model = build_model(ModelConfig(clusters=16, pca_dim=128, inference="eager", seed=1,
                                     threads=1))
