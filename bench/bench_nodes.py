@@ -19,7 +19,8 @@ Reported:
 * ``sustained``: for each tried scan rate, whether every scan was received and every query
   went through the whole pipeline; ``max_sustained_hz`` is the highest rate that did;
 * ``executors``: ``latency_10hz`` and ``e2e_10hz`` of the other set-ups (``single``: one
-  single-threaded executor; ``multi``: rclpy's multi-threaded executor), same drive.
+  single-threaded executor; ``multi``: rclpy's multi-threaded executor; ``processes``:
+  ``lc2 launch --processes``, per-node latency from ``/diagnostics``), same drive.
 
 The probe (publisher and collector) spins on an executor of its own in the same process.
 """
@@ -225,7 +226,8 @@ def _reset_stats(rig: _Rig) -> None:
 
 
 def run(rates: tuple[float, ...] = (10.0, 20.0, 40.0, 80.0), seconds: float = 8.0,
-        speed: float = 10.0, compare: tuple[str, ...] = ("single", "multi")) -> dict[str, Any]:
+        speed: float = 10.0, compare: tuple[str, ...] = ("single", "multi", "processes")
+        ) -> dict[str, Any]:
     """Latency at 10 Hz and the highest sustained scan rate with the launcher's default
     executor set-up, plus the 10 Hz latencies of the ``compare`` set-ups (see the module
     docstring)."""
