@@ -56,6 +56,7 @@
       top_k: 5  # Candidates returned per query. [>= 1, <= 1000]
       max_distance: 0.0  # Candidates with descriptor distance above this are dropped; 0 = keep all. [>= 0.0]
       radius_m: 0.0  # Only geotags within this radius of a position prior; 0 = off. [>= 0.0]
+      query_crops: 2  # FoV crops per LiDAR query (yaws 360/n apart from the camera's); each database entry meets the query through its best crop. 2 = ahead and behind (a street is driven both ways); 1 = only the camera yaw. Used by the nodes, lc2 offline and lc2 eval. [>= 1, <= 64]
     keyframe:  # Which scans become keyframes.
       distance_m: 1.0  # Travelled distance between keyframes. [>= 0.0]
       time_s: 0.0  # Also a keyframe after this much time; 0 = distance only. [>= 0.0]
@@ -85,7 +86,7 @@
       pcm_drift: 0.05  # PCM: odometry drift allowed per metre travelled between two loops' keyframes. [>= 0.0]
       online_check_every: 10  # Online: rerun the rejection every this many keyframes (and whenever loops are pending). [>= 1]
       online_min_loops: 5  # Online: loops held before the first (bootstrap) solve; twice this many rejected in a row trigger a batch re-solve. [>= 1]
-      online_min_span_m: 0.0  # Online: the bootstrap also waits until the held loops' keyframes span this far (odometry): the heading is unobservable from loops a few metres apart; 0 = off. [>= 0.0]
+      online_min_span_m: 100.0  # Online: the bootstrap also waits until the held loops' keyframes span this far (odometry): the heading is unobservable from loops a few metres apart, and a bootstrap on clustered loops sent the corrected odometry metres off; 0 = off. [>= 0.0]
       online_max_checks: 10  # Online: most loops re-tested per scheduled run (bounds the cost per keyframe). [>= 0]
       isam_relinearize_skip: 10  # iSAM2 relinearisation interval (updates). [>= 1]
       isam_relinearize_threshold: 0.1  # iSAM2 relinearises a variable whose update exceeds this (tangent-space norm). [> 0.0]
@@ -135,7 +136,6 @@
       thresholds_m: [10.0, 25.0]  # Ground-truth distance thresholds, metres.
       max_n: 25  # Longest recall@N curve. [>= 1, <= 10000]
       batch_size: 32  # Images encoded per batch. [>= 1, <= 4096]
-      query_crops: 2  # FoV crops per LiDAR panorama (yaws 360/n apart from the camera's): a 3D view meets another view through its best crop. 2 = ahead and behind (a street is driven both ways); 1 = only the camera yaw. [>= 1, <= 64]
     bags:  # Bag tools: lc2 replay and lc2 record.
       replay_rate: 1.0  # Replay speed factor; 0 = as fast as possible. [>= 0.0]
       qos_depth: 100  # History depth of replay publishers; 0 = keep all. [>= 0, <= 1000000]

@@ -168,6 +168,11 @@ class RetrievalConfig:
                              "0 = keep all.", ge=0.0)
     radius_m: float = _p(0.0, "Only geotags within this radius of a position prior; 0 = off.",
                          ge=0.0)
+    query_crops: int = _p(2, "FoV crops per LiDAR query (yaws 360/n apart from the camera's); "
+                          "each database entry meets the query through its best crop. 2 = "
+                          "ahead and behind (a street is driven both ways); 1 = only the "
+                          "camera yaw. Used by the nodes, lc2 offline and lc2 eval.",
+                          ge=1, le=64)
 
 
 @dataclass(frozen=True)
@@ -231,10 +236,11 @@ class PoseGraphConfig:
     online_min_loops: int = _p(5, "Online: loops held before the first (bootstrap) solve; "
                                "twice this many rejected in a row trigger a batch re-solve.",
                                ge=1)
-    online_min_span_m: float = _p(0.0, "Online: the bootstrap also waits until the held "
+    online_min_span_m: float = _p(100.0, "Online: the bootstrap also waits until the held "
                                   "loops' keyframes span this far (odometry): the heading is "
-                                  "unobservable from loops a few metres apart; 0 = off.",
-                                  ge=0.0)
+                                  "unobservable from loops a few metres apart, and a bootstrap "
+                                  "on clustered loops sent the corrected odometry metres off; "
+                                  "0 = off.", ge=0.0)
     online_max_checks: int = _p(10, "Online: most loops re-tested per scheduled run (bounds "
                                 "the cost per keyframe).", ge=0)
     isam_relinearize_skip: int = _p(10, "iSAM2 relinearisation interval (updates).", ge=1)
@@ -317,10 +323,6 @@ class EvalConfig:
     thresholds_m: list[float] = _p([10.0, 25.0], "Ground-truth distance thresholds, metres.")
     max_n: int = _p(25, "Longest recall@N curve.", ge=1, le=10000)
     batch_size: int = _p(32, "Images encoded per batch.", ge=1, le=4096)
-    query_crops: int = _p(2, "FoV crops per LiDAR panorama (yaws 360/n apart from the camera's): "
-                          "a 3D view meets another view through its best crop. 2 = ahead and "
-                          "behind (a street is driven both ways); 1 = only the camera yaw.",
-                          ge=1, le=64)
 
 
 @dataclass(frozen=True)

@@ -237,10 +237,13 @@ class EncoderStage:
         return int(self.model.range_encoder.dim)
 
     def encode_range(self, range_image: np.ndarray) -> np.ndarray:
-        """(H, W) range image in metres -> (D,) descriptor of its camera-FoV crop."""
+        """(H, W) range image in metres -> (C, D) descriptors of its C camera-FoV crops
+        (``retrieval.query_crops``; crop k at the camera yaw + k * 360 / C degrees)."""
         cam = self._cfg.camera
-        x = self.model.prepare_range(range_image, cam.hfov_deg, cam.yaw_deg)
-        return self.model.range_encoder.encode(x[None])[0]
+        n = self._cfg.retrieval.query_crops
+        x = np.stack([self.model.prepare_range(range_image, cam.hfov_deg,
+                                               cam.yaw_deg + k * 360.0 / n) for k in range(n)])
+        return self.model.range_encoder.encode(x)
 
     def encode_disparity(self, disparity: np.ndarray) -> np.ndarray:
         """(H, W) unscaled camera disparity -> (D,) descriptor."""
@@ -316,16 +319,20 @@ class RetrievalStage:
             self.db = database
 
     def query(self, descriptor: np.ndarray) -> list[Candidate]:
-        """Candidates of one (D,) descriptor, best first (``retrieval.top_k``,
+        """Candidates of one query, best first (``retrieval.top_k``,
         ``retrieval.max_distance``).
+
+        Args:
+            descriptor: (D,), or (C, D) for the C FoV crops of one LiDAR query: each
+                database entry is then ranked by its distance to the nearest crop.
 
         Raises:
             DatabaseError: wrong dimension or non-finite values.
         """
-        from lc2_core.database import candidates, search
+        from lc2_core.database import best_of_rows, candidates, search
 
-        result = search(self.db, np.asarray(descriptor, dtype=np.float32),
-                        self._cfg.retrieval.top_k)
+        k = self._cfg.retrieval.top_k
+        result = best_of_rows(search(self.db, np.asarray(descriptor, dtype=np.float32), k), k)
         return candidates(self.db, result, 0, self._cfg.retrieval)
 
     def describe(self) -> dict[str, Any]:

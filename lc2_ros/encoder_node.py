@@ -3,11 +3,14 @@
 Subscribes ``lc2/range_image`` (sensor_msgs/Image ``32FC1``, range in metres, the size of
 the configured sensor / projection) and, with ``nodes.camera_queries``, ``camera/disparity``
 (Image ``32FC1``, unscaled disparity, any size). Publishes ``lc2/descriptor``: Image
-``32FC1`` of 1 x D, header copied from the source image. The model loads at start
-(``model.weights`` or the shipped light model) with the inference path ``model.inference``
-(``auto`` keeps the fastest path within ``model.tolerance`` of eager fp32) on
-``model.device`` (``auto`` = CUDA when present); a model that cannot be loaded is one fatal
-error naming the directory. The core is :class:`lc2_core.pipeline.EncoderStage`.
+``32FC1`` of C x D, header copied from the source image: one row per FoV crop of a range
+image (C = ``retrieval.query_crops``, crop k at the camera yaw + k * 360 / C degrees), one
+row (1 x D, DESIGN.md's contract) for a camera disparity or with ``query_crops`` 1. The
+model loads at start (``model.weights`` or the shipped light model) with the inference
+path ``model.inference`` (``auto`` keeps the fastest path within ``model.tolerance`` of
+eager fp32) on ``model.device`` (``auto`` = CUDA when present); a model that cannot be
+loaded is one fatal error naming the directory. The core is
+:class:`lc2_core.pipeline.EncoderStage`.
 
 Dropped inputs (by reason in ``/diagnostics``): ``wrong_encoding``, ``wrong_image_size``,
 ``malformed_image`` (data length / step), ``bad_image`` (e.g. NaN in a disparity the model
@@ -80,8 +83,8 @@ class EncoderNode(Lc2Node):
         self._publish(desc, msg)
 
     def _publish(self, desc: np.ndarray, src: Image) -> None:
-        self.pub.publish(array_to_image(desc.reshape(1, -1).astype(np.float32), src.header,
-                                        "32FC1"))
+        rows = desc.reshape(-1, desc.shape[-1]).astype(np.float32)
+        self.pub.publish(array_to_image(rows, src.header, "32FC1"))
         self.diag.published(OUT)
 
 

@@ -1,6 +1,8 @@
 """retrieval_node: place descriptors -> top-N geotagged database matches.
 
-Subscribes ``lc2/descriptor`` (Image ``32FC1``, 1 x D); publishes ``lc2/loop_candidates``,
+Subscribes ``lc2/descriptor`` (Image ``32FC1``, C x D: one row per view of the query, e.g.
+the FoV crops of a range image; every database entry meets the query through its nearest
+row); publishes ``lc2/loop_candidates``,
 a sensor_msgs/PointCloud2 used as a typed table (frame ``nodes.map_frame``, header stamp =
 the query's stamp, one row per candidate, best first, possibly zero rows):
 
@@ -41,6 +43,9 @@ from lc2_ros.conversions import array_to_cloud, image_to_array, make_header
 __all__ = ["CANDIDATE_DTYPE", "RetrievalNode", "candidates_to_table", "main"]
 
 OUT = "lc2/loop_candidates"
+
+#: Most rows (views: FoV crops) of one descriptor message (``retrieval.query_crops`` <= 64).
+MAX_VIEWS = 64
 
 #: Row layout of the ``lc2/loop_candidates`` table.
 CANDIDATE_DTYPE = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("yaw", "<f8"),
@@ -84,11 +89,12 @@ class RetrievalNode(Lc2Node):
             raise InputDropped("wrong_encoding", f"descriptor must be 32FC1, got "
                                f"{msg.encoding!r}")
         dim = self.stage.db.dim
-        if msg.height * msg.width != dim:
+        if msg.width != dim or not 1 <= msg.height <= MAX_VIEWS:
             raise InputDropped("wrong_descriptor_dim", f"descriptor is {msg.height} x "
-                               f"{msg.width}, the database holds {dim}-dimensional ones")
+                               f"{msg.width}, the database holds {dim}-dimensional ones (1 to "
+                               f"{MAX_VIEWS} rows of {dim})")
         try:
-            desc = image_to_array(msg).reshape(-1)
+            desc = image_to_array(msg).reshape(msg.height, dim)
         except MessageError as exc:
             raise InputDropped("bad_descriptor", str(exc)) from None
         table = candidates_to_table(self.stage.query(desc))

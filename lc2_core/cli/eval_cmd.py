@@ -69,7 +69,7 @@ def run_recall(args: argparse.Namespace) -> int:
     bench = run_benchmark(ds, model, args.db_session, args.query_session,
                           thresholds_m=thresholds, max_n=cfg.eval.max_n,
                           batch_size=cfg.eval.batch_size,
-                          crops=cfg.eval.query_crops,
+                          crops=cfg.retrieval.query_crops,
                           scancontext=not args.no_scancontext, plot_dir=plots)
     doc = bench.to_json(float(args.threshold))
     atomic_write_json(args.json, doc)

@@ -15,7 +15,14 @@ from lc2_core.database.errors import (
     IntegrityError,
     SourceError,
 )
-from lc2_core.database.search import Candidate, SearchResult, candidates, index_spec, search
+from lc2_core.database.search import (
+    Candidate,
+    SearchResult,
+    best_of_rows,
+    candidates,
+    index_spec,
+    search,
+)
 from lc2_core.database.store import (
     GEOTAG_COLUMNS,
     Database,
@@ -44,6 +51,7 @@ __all__ = [
     "SourceError",
     "VerifyReport",
     "append_database",
+    "best_of_rows",
     "candidates",
     "create_database",
     "index_spec",

@@ -29,6 +29,7 @@ from lc2_core.database.store import Database
 __all__ = [
     "Candidate",
     "SearchResult",
+    "best_of_rows",
     "build_index",
     "candidates",
     "exact_search",
@@ -223,6 +224,25 @@ def search(db: Database, queries: np.ndarray, k: int, *, prior_xy: np.ndarray | 
     valid = j >= 0
     out_i[:, : j.shape[1]] = np.where(valid, j, -1)
     out_d[:, : j.shape[1]] = np.where(valid, similarity_to_distance(s), np.inf)
+    return SearchResult(out_i, out_d)
+
+
+def best_of_rows(result: SearchResult, k: int) -> SearchResult:
+    """One row from the rows of one query's views (e.g. the FoV crops of a LiDAR
+    panorama): each entry at its smallest distance over the rows, the ``k`` nearest first.
+
+    With every row's top ``k`` given, this is exactly the top ``k`` of the per-entry minimum.
+    """
+    idx, dist = result.indices.reshape(-1), result.distances.reshape(-1)
+    keep = idx >= 0
+    idx, dist = idx[keep], dist[keep]
+    order = np.lexsort((idx, dist))  # by distance, ties by index: deterministic
+    idx, dist = idx[order], dist[order]
+    _, first = np.unique(idx, return_index=True)
+    first = np.sort(first)[:k]
+    out_i = np.full((1, k), -1, dtype=np.int64)
+    out_d = np.full((1, k), np.inf, dtype=np.float32)
+    out_i[0, :first.size], out_d[0, :first.size] = idx[first], dist[first]
     return SearchResult(out_i, out_d)
 
 

@@ -5,8 +5,9 @@ and one odometry factor to an iSAM2 instance (bounded cost). Loop candidates go 
 rank and descriptor gates, then:
 
 * before the graph has any accepted loop, they are held until ``online_min_loops`` have
-  arrived (and, with ``online_min_span_m`` > 0, their keyframes span that much odometry:
-  loops a few metres apart cannot fix the heading); then a *bootstrap* runs the batch solver
+  arrived and their keyframes span ``online_min_span_m`` of odometry (loops a few metres
+  apart cannot fix the heading) - or, in an area smaller than that, until
+  :data:`SPAN_WAIVER` times ``online_min_loops`` are held; then a *bootstrap* runs the batch solver
   (:func:`~lc2_core.posegraph.graph.solve` with ``pose_graph.rejection``) over everything
   so far and restarts iSAM2 from its result with the accepted loops (a single loop cannot
   be told true or false, a few can);
@@ -65,9 +66,13 @@ from lc2_core.posegraph.graph import (
     studentized_d2,
 )
 
-__all__ = ["STATE_FORMAT", "LoopRecord", "OnlinePoseGraph"]
+__all__ = ["SPAN_WAIVER", "STATE_FORMAT", "LoopRecord", "OnlinePoseGraph"]
 
 log = logging.getLogger(__name__)
+
+#: Held loops, in multiples of ``online_min_loops``, that bootstrap whatever their span
+#: (a robot that stays in an area smaller than ``online_min_span_m``).
+SPAN_WAIVER = 4
 
 STATE_FORMAT = "lc2-pose-graph"
 _STATE_VERSION = 1
@@ -302,8 +307,10 @@ class OnlinePoseGraph:
         """Handle pending loops, then (``recheck``) the scheduled re-check."""
         pending = [r for r in self._loops if r.status == _PENDING]
         if not self._bootstrapped:
-            if (len(pending) >= self.cfg.online_min_loops
-                    and self._span(pending) >= self.cfg.online_min_span_m):
+            n = len(pending)
+            if n >= self.cfg.online_min_loops and (
+                    n >= SPAN_WAIVER * self.cfg.online_min_loops
+                    or self._span(pending) >= self.cfg.online_min_span_m):
                 self._bootstrap()
             return
         for rec in pending:

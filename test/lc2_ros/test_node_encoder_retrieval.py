@@ -54,12 +54,20 @@ def test_encoder_node_descriptors_equal_the_core(ros: Any, tiny_model_dir: Path)
     pub.publish(array_to_image(img, make_header(7 * S + 5, "os_lidar"), "32FC1"))
     assert ros.spin_until(lambda: len(out) == 1)
     msg = out[0]
-    assert (msg.encoding, msg.height, msg.width) == ("32FC1", 1, 64)
+    # one row per FoV crop (retrieval.query_crops: ahead and behind)
+    assert (msg.encoding, msg.height, msg.width) == ("32FC1", 2, 64)
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (7, 5)
     assert msg.header.frame_id == "os_lidar"
-    ref = EncoderStage(_cfg(tiny_model_dir)).encode_range(img)
-    np.testing.assert_allclose(image_to_array(msg)[0], ref, atol=1e-6)
-    assert float(np.linalg.norm(ref)) == pytest.approx(1.0, abs=1e-5)
+    stage = EncoderStage(_cfg(tiny_model_dir))
+    ref = stage.encode_range(img)
+    np.testing.assert_allclose(image_to_array(msg), ref, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(ref, axis=1), 1.0, atol=1e-5)
+    # row k is the crop at the camera yaw + k * 180 deg
+    model, cam = stage.model, Config().camera
+    behind = model.range_encoder.encode(model.prepare_range(img, cam.hfov_deg,
+                                                            cam.yaw_deg + 180.0)[None])[0]
+    np.testing.assert_allclose(ref[1], behind, atol=1e-6)
+    assert np.abs(ref[0] - ref[1]).max() > 1e-3
 
 
 @pytest.mark.parametrize(("case", "reason"), [("mono8", "wrong_encoding"),
@@ -132,6 +140,28 @@ def test_retrieval_node_candidates_table(ros: Any, tiny_model_dir: Path,
     np.testing.assert_allclose(table["distance"], [c.distance for c in ref], rtol=1e-6)
 
 
+def test_retrieval_node_ranks_by_the_nearest_row(ros: Any, tiny_model_dir: Path,
+                                                 tiny_database: Path) -> None:
+    """A query of two crops: each database entry meets it through its nearer crop."""
+    node = ros.add(RetrievalNode(context=ros.context, namespace=ros.ns,
+        parameter_overrides=_params(
+        tiny_model_dir, tiny_database, **{"retrieval.top_k": 4})))
+    out = ros.collect(PointCloud2, "lc2/loop_candidates")
+    pub = ros.publisher(Image, "lc2/descriptor")
+    db = node.stage.db
+    rows = np.stack([db.descriptors[30], db.descriptors[17]]).astype(np.float32)
+    pub.publish(array_to_image(rows, make_header(3 * S, "os_lidar"), "32FC1"))
+    assert ros.spin_until(lambda: len(out) == 1)
+    table = cloud_to_array(out[0])
+    # both exact matches first (distance 0), then the nearest others of either row
+    assert sorted(table["db_index"][:2]) == [17, 30]
+    np.testing.assert_allclose(table["distance"][:2], 0.0, atol=1e-3)
+    d = np.linalg.norm(db.descriptors[:, None] - rows[None], axis=-1).min(1)
+    d[[17, 30]] = np.inf
+    assert list(table["db_index"][2:]) == list(np.argsort(d)[:2])
+    assert list(table["rank"]) == [0, 1, 2, 3]
+
+
 def test_retrieval_node_drops_wrong_descriptors_and_keeps_serving(
         ros: Any, tiny_model_dir: Path, tiny_database: Path) -> None:
     node = ros.add(RetrievalNode(context=ros.context, namespace=ros.ns,
@@ -141,10 +171,11 @@ def test_retrieval_node_drops_wrong_descriptors_and_keeps_serving(
     pub = ros.publisher(Image, "lc2/descriptor")
     header = make_header(S, "os_lidar")
     pub.publish(array_to_image(np.ones((1, 63), np.float32), header, "32FC1"))
+    pub.publish(array_to_image(np.ones((65, 64), np.float32), header, "32FC1"))
     pub.publish(array_to_image(np.full((1, 64), np.nan, np.float32), header, "32FC1"))
     pub.publish(array_to_image(np.ones((1, 64), np.float64), header, "64FC1"))
-    assert ros.spin_until(lambda: sum(node.diag.snapshot()["drops"].values()) == 3)
-    assert node.diag.snapshot()["drops"] == {"wrong_descriptor_dim": 1, "bad_descriptor": 1,
+    assert ros.spin_until(lambda: sum(node.diag.snapshot()["drops"].values()) == 4)
+    assert node.diag.snapshot()["drops"] == {"wrong_descriptor_dim": 2, "bad_descriptor": 1,
                                              "wrong_encoding": 1}
     # a database path that does not exist, set at run time: refused, the old one stays
     res = node.set_parameters([Parameter("database.path", value="/nonexistent/db")])[0]

@@ -76,7 +76,8 @@ def street_setup(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     for i in range(N_SCANS):
         pose = _gt_pose(float(i), LATERAL)
         pts = _scan(world, pose)
-        desc.append(enc.encode_range(ri.project(np.stack([pts[c] for c in "xyz"], 1))))
+        # the database holds the crop at the camera yaw (row 0 of a query)
+        desc.append(enc.encode_range(ri.project(np.stack([pts[c] for c in "xyz"], 1)))[0])
         geo[i, 4:7] = pose[:3, 3] + rng.normal(0.0, 1.0, 3) * [1.0, 1.0, 0.0]
         geo[i, 7] = 0.0
     part = PartData("map", "test street", np.stack(desc).astype(np.float32), geo,
@@ -178,7 +179,7 @@ def _same_as_offline(setup: dict[str, Any], scans: list[np.ndarray], odo: list[n
     assert [r.scan_stamp_ns for r in offline] == [stamp_to_ns(m.header.stamp) for m in online]
     for res, img in zip(offline, online, strict=True):
         np.testing.assert_array_equal(res.image, image_to_array(img))
-    by_stamp = {stamp_to_ns(m.header.stamp): image_to_array(m)[0] for m in descs}
+    by_stamp = {stamp_to_ns(m.header.stamp): image_to_array(m) for m in descs}
     table = {stamp_to_ns(m.header.stamp): cloud_to_array(m) for m in cands}
     for res in offline:
         d = enc.encode_range(res.image)

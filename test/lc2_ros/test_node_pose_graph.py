@@ -53,7 +53,9 @@ def _table(stamp: int, rows: list[tuple[float, float, int]]) -> PointCloud2:
 
 
 def _start(ros: Any, **over: Any) -> PoseGraphNode:
-    params = {"nodes.log_throttle_s": 60.0, "nodes.path_period_s": 0.05, **over}
+    # the drive is 80 m long: bootstrap on loops 30 m apart (default 100 m)
+    params = {"nodes.log_throttle_s": 60.0, "nodes.path_period_s": 0.05,
+              "pose_graph.online_min_span_m": 30.0, **over}
     return ros.add(PoseGraphNode(context=ros.context, namespace=ros.ns,
         parameter_overrides=[
         Parameter(k, value=v) for k, v in params.items()]))

@@ -24,7 +24,9 @@ TINY = {
     "model": {"inference": "eager", "threads": 1},
     # with the default 3, the bootstrap took a GNSS-outlier geotag near the start together
     # with two true loops, and every later true loop failed the test (ATE 58 m)
-    "pose_graph": {"online_min_loops": 5},
+    # a 150 m route: bootstrap on loops 30 m apart (default 100 m, which under load put the
+    # live bootstrap after the last odometry sample)
+    "pose_graph": {"online_min_loops": 5, "online_min_span_m": 30.0},
 }
 
 

@@ -249,3 +249,17 @@ def test_db_second_writer_refused(tmp_path: Path) -> None:
     finally:
         os.close(fd)
     assert len(append_database(path, _part("day2", 5, 1), ENC)) == 10
+
+
+def test_best_of_rows_keeps_each_entry_at_its_nearest_row() -> None:
+    from lc2_core.database import SearchResult, best_of_rows
+
+    # two rows (crops) of one query, top 3 each; entry 7 is in both
+    res = SearchResult(np.array([[7, 2, 5], [4, 7, -1]]),
+                       np.array([[0.30, 0.50, 0.90], [0.10, 0.20, np.inf]], np.float32))
+    out = best_of_rows(res, 3)
+    assert out.indices.tolist() == [[4, 7, 2]]
+    np.testing.assert_allclose(out.distances, [[0.10, 0.20, 0.50]])
+    padded = best_of_rows(SearchResult(np.array([[3, -1]]), np.array([[0.4, np.inf]],
+                                                                     np.float32)), 2)
+    assert padded.indices.tolist() == [[3, -1]] and np.isinf(padded.distances[0, 1])

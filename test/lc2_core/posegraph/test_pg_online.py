@@ -118,3 +118,20 @@ def test_bootstrap_waits_for_loop_spread(square):
     assert not og.bootstrapped
     og.add_loop(LoopCandidate(stamps[45], 45, 45, *gt[45, :3, 3]))  # 45 m of path away
     assert og.bootstrapped and sum(r.status == 1 for r in og.loops) == 6
+
+
+def test_bootstrap_in_a_small_area_after_enough_loops(square):
+    """Loops that never spread (a robot staying in a small area) still bootstrap once
+    SPAN_WAIVER times online_min_loops are held."""
+    from lc2_core.posegraph.online import SPAN_WAIVER
+
+    stamps, gt, odom = square
+    cfg = PoseGraphConfig(loop_sigma=2.0, loop_inlier_radius_m=6.0, online_min_loops=3,
+                          online_min_span_m=1000.0)
+    og = OnlinePoseGraph(cfg)
+    for i in range(40):
+        og.add_keyframe(stamps[i], odom[i])
+    for n, i in enumerate(range(0, 40, 3)[:SPAN_WAIVER * 3]):
+        assert not og.bootstrapped, n
+        og.add_loop(LoopCandidate(stamps[i], i, i, *gt[i, :3, 3]))
+    assert og.bootstrapped and sum(r.status == 1 for r in og.loops) == SPAN_WAIVER * 3
