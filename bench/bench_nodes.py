@@ -6,7 +6,9 @@ shipped light model (``model.inference`` auto: the fastest path within
 tolerance) and a 1000-entry database built by it. A publisher replays a synthetic street
 drive at ``speed`` (10 m/s): 64 x 1024 scans (the z-buffered returns of a street of random
 buildings, ~45k points, 0.5 MB) plus odometry at the same stamps; keyframes every 1 m,
-queries every 5 m (2 Hz at 10 m/s, whatever the scan rate).
+queries every 5 m (2 Hz at 10 m/s, whatever the scan rate). The database holds 200 places
+of the same street (range descriptors of scans every 2 m, noisy geotags) among 800 random
+distractors, so the pose graph sees mostly true loops.
 
 Reported:
 
@@ -67,10 +69,16 @@ def _scans(world: np.ndarray, poses: list[np.ndarray]) -> list[np.ndarray]:
     return out
 
 
-def _setup(root: Path) -> Path:
-    """Params file: shipped model, a 1000-entry database, queries every 5 m."""
+def _setup(root: Path, world: np.ndarray) -> Path:
+    """Params file: shipped model, a 1000-entry database, queries every 5 m.
+
+    The database is 200 places of the street (the range descriptor of a scan every 2 m
+    along the drive's line, geotagged with 1 m noise) and 800 random distractors geotagged
+    1 km away, so retrieval finds true loops among false ones, as on a real drive.
+    """
     from lc2_core.database import EncoderInfo, PartData, create_database
     from lc2_core.model import load_model
+    from lc2_core.pipeline import EncoderStage
 
     cfg = Config()
     cfg = dataclasses.replace(
@@ -80,14 +88,23 @@ def _setup(root: Path) -> Path:
         nodes=dataclasses.replace(cfg.nodes, points_sensor_qos=False, qos_depth=100))
     model = load_model(None, dataclasses.replace(cfg.model, inference="eager"))
     rng = np.random.default_rng(0)
-    n = 1000
-    disp = rng.uniform(0.05, 1.0, (n, *model.input_shape)).astype(np.float32)
-    desc = model.disparity_encoder.encode(disp, batch_size=100)
-    geo = np.full((n, 8), np.nan)
-    geo[:, 4] = np.arange(n) * 0.4
-    geo[:, 5:7] = 0.0
-    create_database(root / "db", PartData("bench", "random", desc, geo,
-                                          [f"b{i}" for i in range(n)]),
+    places = [yaw_matrix(0.0, (x, 1.0, 1.8)) for x in np.arange(0.0, 400.0, 2.0)]
+    enc, lidar = EncoderStage(cfg, model), preset("os1-64")
+    real = []
+    for pose in places:
+        rel = world - pose[:3, 3].astype(np.float32)
+        real.append(enc.encode_range(project(rel[np.einsum("ij,ij->i", rel, rel) < 3600.0],
+                                             lidar).range)[0])
+    n_rand = 1000 - len(places)
+    disp = rng.uniform(0.05, 1.0, (n_rand, *model.input_shape)).astype(np.float32)
+    desc = np.concatenate([np.stack(real), model.disparity_encoder.encode(disp, batch_size=100)])
+    geo = np.full((len(desc), 8), np.nan)
+    geo[:len(places), 4:7] = [p[:3, 3] + rng.normal(0.0, 1.0, 3) * [1, 1, 0] for p in places]
+    geo[len(places):, 4] = 1000.0 + np.arange(n_rand) * 0.4
+    geo[len(places):, 5:7] = 0.0
+    create_database(root / "db", PartData("bench", "street + distractors",
+                                          desc.astype(np.float32), geo,
+                                          [f"b{i}" for i in range(len(desc))]),
                     EncoderInfo.of(model, "disparity"), None)
     cfg = dataclasses.replace(cfg, database=dataclasses.replace(cfg.database,
                                                                 path=str(root / "db")))
@@ -235,7 +252,7 @@ def run(rates: tuple[float, ...] = (10.0, 20.0, 40.0, 80.0), seconds: float = 8.
 
     world = street_points(400.0, ground_points=150000)
     with tempfile.TemporaryDirectory() as tmp:
-        params = _setup(Path(tmp))
+        params = _setup(Path(tmp), world)
         results = {"executor": EXECUTORS[0],
                    **_run_rig(params, world, EXECUTORS[0], rates, seconds, speed)}
         results["executors"] = {
