@@ -225,10 +225,13 @@ class EncoderStage:
         self.model = model if model is not None else load_model(weights, cfg.model)
 
     def warmup(self) -> None:
-        """Encode one blank input per modality, so inference-path selection (``auto``) and
-        lazy initialisation happen at start, not on the first real message."""
+        """Encode blank inputs of the batch shapes the stage uses (a range query's
+        ``retrieval.query_crops`` crops, one disparity), so inference-path selection
+        (``auto``, per batch shape) and lazy initialisation happen at start, not on the
+        first real message."""
         blank = np.zeros(self.model.input_shape, dtype=np.float32)
-        self.model.range_encoder.encode(blank[None])
+        self.model.range_encoder.encode(np.repeat(blank[None], self._cfg.retrieval.query_crops,
+                                                  axis=0))
         self.model.disparity_encoder.encode(blank[None])
 
     @property

@@ -107,6 +107,19 @@ def test_encoder_node_camera_queries(ros: Any, tiny_model_dir: Path) -> None:
     np.testing.assert_allclose(image_to_array(out[0])[0], ref, atol=1e-6)
 
 
+def test_encoder_warmup_selects_paths_for_the_query_batch(tiny_model_dir: Path) -> None:
+    """``auto`` times the paths per batch shape: the warm-up covers a query's crops, so the
+    first real range image does not pay for the selection."""
+    cfg = _cfg(tiny_model_dir)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, inference="auto"),
+                              retrieval=dataclasses.replace(cfg.retrieval, query_crops=3))
+    stage = EncoderStage(cfg)
+    stage.warmup()
+    h, w = stage.model.input_shape
+    assert (3, h, w) in stage.model.range_encoder._paths
+    assert (1, h, w) in stage.model.disparity_encoder._paths
+
+
 def test_encoder_node_missing_model_is_one_clear_error(rclpy_context: Any,
                                                        tmp_path: Path) -> None:
     with pytest.raises(Lc2Error, match=f"model directory {tmp_path / 'nope'} does not exist"):
