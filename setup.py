@@ -18,7 +18,7 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=["lc2_core", "lc2_core.*", "lc2_ros", "lc2_ros.*"]),
-    package_data={"lc2_core": ["presets/*.yaml", "models/*/*"]},
+    package_data={"lc2_core": ["presets/*.yaml", "models/*/*"], "lc2_ros": ["*.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

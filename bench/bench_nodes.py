@@ -125,8 +125,10 @@ class _Rig:
         from visualization_msgs.msg import MarkerArray
 
         from lc2_ros.launcher import NodeSpinner, create_nodes, ros_arguments
+        from lc2_ros.middleware import use_shipped_profile
         from lc2_ros.watch import DiagnosticsWatcher
 
+        use_shipped_profile()  # as lc2's own processes do (before the first participant)
         self.ctx = Context()
         self.proc: subprocess.Popen[bytes] | None = None
         self.nodes: dict[str, Any] = {}

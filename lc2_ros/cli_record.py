@@ -36,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     from lc2_core.config import load_config
+    from lc2_ros.middleware import use_shipped_profile
     from lc2_ros.record import RecordOptions, record
 
     bags = load_config(args.config).bags
@@ -45,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, lambda *_: stop.append(True))
                 for s in (signal.SIGINT, signal.SIGTERM)}
     deadline = None if args.duration is None else time.monotonic() + args.duration
+    use_shipped_profile()
     context = Context()
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node(

@@ -61,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     from lc2_core.config import load_config
+    from lc2_ros.middleware import use_shipped_profile
     from lc2_ros.replay import ReplayOptions, parse_remaps, replay_bag
 
     if args.info:
@@ -83,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
     stop = []
     previous = {s: signal.signal(s, lambda *_: stop.append(True))
                 for s in (signal.SIGINT, signal.SIGTERM)}
+    use_shipped_profile()
     context = Context()
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("lc2_replay", context=context)

@@ -36,6 +36,7 @@ from rclpy.qos import (
 from lc2_core.config import Config, NodesConfig, config_from_dict, flatten, unflatten
 from lc2_core.errors import Lc2Error
 from lc2_ros.diagnostics import NodeDiagnostics
+from lc2_ros.middleware import use_shipped_profile
 from lc2_ros.params import config_keys, declare_config
 
 __all__ = ["InputDropped", "Lc2Node", "odom_qos", "points_qos", "reliable_qos", "run_node",
@@ -177,6 +178,7 @@ def run_node(factory: Callable[[], Lc2Node], args: Sequence[str] | None = None) 
     Returns:
         0 after a normal shutdown, 1 when the node could not start.
     """
+    use_shipped_profile()
     rclpy.init(args=list(args) if args is not None else sys.argv)
     node: Lc2Node | None = None
     try:

@@ -38,6 +38,7 @@ from typing import Any
 
 from lc2_core.config import default_config_path
 from lc2_core.errors import ConfigError, Lc2Error
+from lc2_ros.middleware import use_shipped_profile
 
 __all__ = ["EXECUTORS", "NODES", "NodeSpinner", "create_nodes", "ros_arguments",
            "run_in_process", "run_processes"]
@@ -189,6 +190,7 @@ def run_in_process(params_file: str | Path | None = None, remaps: Sequence[str] 
     if executor not in EXECUTORS:
         raise ConfigError(f"executor {executor!r} is not one of {', '.join(EXECUTORS)}")
     args = ros_arguments(params_file, remaps, extra)
+    use_shipped_profile()
     context = Context()
     rclpy.init(args=["lc2-launch", *args], context=context,
                signal_handler_options=SignalHandlerOptions.ALL)
@@ -234,6 +236,7 @@ def run_processes(params_file: str | Path | None = None, remaps: Sequence[str] =
         0 after a clean stop; the exit status of the first node that failed otherwise.
     """
     args = ros_arguments(params_file, remaps, extra)
+    use_shipped_profile()  # the children inherit it
     stop = {"signal": 0}
 
     def on_signal(signum: int, _frame: Any) -> None:

@@ -31,6 +31,9 @@ def rclpy_context():
     import rclpy
     from rclpy.context import Context
 
+    from lc2_ros.middleware import use_shipped_profile
+
+    use_shipped_profile()  # as lc2's own processes: one profile on both ends
     ctx = Context()
     rclpy.init(context=ctx)
     try:
