@@ -25,6 +25,7 @@ import yaml
 from lc2_core.errors import ConfigError
 
 __all__ = [
+    "MOVED_KEYS",
     "BagsConfig",
     "CameraConfig",
     "Config",
@@ -538,12 +539,21 @@ def _check_value(key: str, value: Any, hint: Any, meta: Mapping[str, Any]) -> An
     return value
 
 
+#: Keys that moved to another section: old dotted name -> new one (named in the error).
+MOVED_KEYS = {"eval.query_crops": "retrieval.query_crops"}
+
+
 def _build_section(name: str, cls: type, values: Mapping[str, Any]) -> Any:
     if not isinstance(values, Mapping):
         raise ConfigError(f"{name}: expected a mapping of keys, got {values!r}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - set(fields))
+    moved = [f"{name}.{k} is now {MOVED_KEYS[f'{name}.{k}']}" for k in unknown
+             if f"{name}.{k}" in MOVED_KEYS]
+    if moved:
+        raise ConfigError(f"{name}: {'; '.join(moved)} (the nodes, lc2 offline and lc2 eval "
+                          "share it)")
     if unknown:
         raise ConfigError(f"{name}: unknown key(s) {', '.join(f'{name}.{k}' for k in unknown)}; "
                           f"known: {', '.join(fields)}")

@@ -49,6 +49,7 @@ def test_negative_fov_names_key_and_value() -> None:
     ({"depth": {"clip": float("nan")}}, r"depth\.clip: expected a finite number"),
     ({"camera": {"extrinsic_xyz_m": [0, "a", 0]}}, r"camera\.extrinsic_xyz_m\[1\]"),
     ({"projection": {"height": True}}, r"expected an integer, got True"),
+    ({"eval": {"query_crops": 2}}, r"eval\.query_crops is now retrieval\.query_crops"),
 ])
 def test_bad_values_raise_with_key(data: dict, pattern: str) -> None:
     with pytest.raises(ConfigError, match=pattern):
