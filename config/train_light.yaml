@@ -4,9 +4,10 @@
 #   lc2 train --config config/train_light.yaml --data out/train_town_s1 --out out/lc2-light
 # pooling 'gem' stops after phase 1 (GeM + psi-contrastive): in the runs we could afford on
 # 2 shared cores, phase 2 (NetVLAD + triplets; pooling: netvlad) lowered the cross-modal
-# recall. Phase 1 runs 16 epochs with a per-step cosine decay of the learning rate to 5 %
+# recall. Phase 1 runs 32 epochs with a per-step cosine decay of the learning rate to 5 %
 # (phase1_lr_final): the constant 1e-3 of the first recipe plateaued after 4 epochs and
-# drifted (16 constant epochs were worse than 8). Keys not given here keep their defaults
+# drifted (16 constant epochs were worse than 8); with the decay 8 < 12 < 16 < 32 epochs,
+# also on a validation town of a third seed (README). Keys not given here keep their defaults
 # (config/lc2.yaml, model and train).
 model:
   variant: light
@@ -17,8 +18,8 @@ model:
   pca_dim: 256
 train:
   seed: 0
-  threads: 1
-  phase1_epochs: 16
+  threads: 2
+  phase1_epochs: 32
   phase1_places: 16
   phase1_lr: 0.001
   phase1_lr_final: 0.05

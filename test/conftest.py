@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 from pathlib import Path
 
@@ -75,3 +76,16 @@ def _self_database(dataset: Path, session: str, cfg, out: Path) -> Path:
 def self_database():
     """The :func:`_self_database` builder (a fixture: test modules cannot import siblings)."""
     return _self_database
+
+
+_DOMAINS = itertools.count()
+
+
+@pytest.fixture
+def own_ros_domain(monkeypatch: pytest.MonkeyPatch) -> int:
+    """A ROS domain of this test's own (101-200, apart from the session's 1-100), so the
+    processes a live test starts cannot meet those of another test."""
+    domain = 101 + (os.getpid() + next(_DOMAINS)) % 100
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+    return domain
+

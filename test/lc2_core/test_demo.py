@@ -42,7 +42,7 @@ def test_cache_keys_follow_config_and_code() -> None:
 
 
 @pytest.mark.timeout(300)
-def test_demo_pipeline_on_a_tiny_town(self_database, tmp_path: Path,
+def test_demo_pipeline_on_a_tiny_town(self_database, own_ros_domain: int, tmp_path: Path,
                                       capsys: pytest.CaptureFixture) -> None:
     from lc2_core.demo import cached_dataset, demo_config, run_demo
 

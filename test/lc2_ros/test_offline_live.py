@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from lc2_core.config import config_from_dict
+from lc2_core.errors import Lc2Error
 
 TINY = {
     "sensor": {"preset": "vlp-16", "columns": 512},
@@ -31,7 +32,7 @@ TINY = {
 
 
 @pytest.mark.timeout(240)
-def test_offline_equals_live(self_database, tmp_path: Path) -> None:
+def test_offline_equals_live(self_database, own_ros_domain: int, tmp_path: Path) -> None:
     from lc2_core.demo import live_run_folder, run_live
     from lc2_core.offline import BagInput, run_offline
     from lc2_core.sim import simulate
@@ -43,8 +44,13 @@ def test_offline_equals_live(self_database, tmp_path: Path) -> None:
     bag = tmp_path / "ds" / "night" / "bag"
 
     off = run_offline(BagInput(bag), cfg, tmp_path / "offline", progress=False)
-    live_out = run_live(cfg, bag, db, tmp_path / "live", rate=4.0, start_timeout_s=90.0,
-                        drain_timeout_s=60.0)
+    try:
+        live_out = run_live(cfg, bag, db, tmp_path / "live", rate=4.0, start_timeout_s=90.0,
+                            drain_timeout_s=60.0)
+    except Lc2Error as exc:  # show what the processes said
+        logs = sorted((tmp_path / "live").rglob("*.log"))
+        pytest.fail(f"{exc}\n" + "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}"
+                                           for p in logs))
     live = live_run_folder(cfg, bag, live_out, tmp_path / "live_run")
 
     # every message went through: all delivered, no drops in any node
