@@ -53,14 +53,19 @@ __all__ = ["run"]
 S = 1_000_000_000
 
 
+def _local(world: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """The world's points within 60 m of ``pose``, in its frame."""
+    rel = world - pose[:3, 3].astype(np.float32)
+    return rel[np.einsum("ij,ij->i", rel, rel) < 3600.0] @ pose[:3, :3].astype(np.float32)
+
+
 def _scans(world: np.ndarray, poses: list[np.ndarray]) -> list[np.ndarray]:
     """Sensor-like scans: the nearest return per 64 x 1024 pixel within 60 m."""
     lidar = preset("os1-64")
     dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
     out = []
     for pose in poses:
-        rel = world - pose[:3, 3].astype(np.float32)
-        local = rel[np.einsum("ij,ij->i", rel, rel) < 3600.0] @ pose[:3, :3].astype(np.float32)
+        local = _local(world, pose)
         img = project(local, lidar)
         pts = local[img.index[img.valid]]
         arr = np.zeros(len(pts), dtype)
@@ -90,11 +95,7 @@ def _setup(root: Path, world: np.ndarray) -> Path:
     rng = np.random.default_rng(0)
     places = [yaw_matrix(0.0, (x, 1.0, 1.8)) for x in np.arange(0.0, 400.0, 2.0)]
     enc, lidar = EncoderStage(cfg, model), preset("os1-64")
-    real = []
-    for pose in places:
-        rel = world - pose[:3, 3].astype(np.float32)
-        real.append(enc.encode_range(project(rel[np.einsum("ij,ij->i", rel, rel) < 3600.0],
-                                             lidar).range)[0])
+    real = [enc.encode_range(project(_local(world, pose), lidar).range)[0] for pose in places]
     n_rand = 1000 - len(places)
     disp = rng.uniform(0.05, 1.0, (n_rand, *model.input_shape)).astype(np.float32)
     desc = np.concatenate([np.stack(real), model.disparity_encoder.encode(disp, batch_size=100)])
@@ -114,7 +115,8 @@ def _setup(root: Path, world: np.ndarray) -> Path:
 
 
 class _Rig:
-    """The four nodes plus a probe node, spun by a background multi-threaded executor."""
+    """The four nodes (in this process on ``executor``'s set-up, or ``processes``: launched
+    by ``lc2 launch --processes``) plus a probe node that feeds and times them."""
 
     def __init__(self, params: Path, executor: str) -> None:
         import rclpy

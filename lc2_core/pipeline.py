@@ -243,10 +243,8 @@ class EncoderStage:
         """(H, W) range image in metres -> (C, D) descriptors of its C camera-FoV crops
         (``retrieval.query_crops``; crop k at the camera yaw + k * 360 / C degrees)."""
         cam = self._cfg.camera
-        n = self._cfg.retrieval.query_crops
-        x = np.stack([self.model.prepare_range(range_image, cam.hfov_deg,
-                                               cam.yaw_deg + k * 360.0 / n) for k in range(n)])
-        return self.model.range_encoder.encode(x)
+        return self.model.range_encoder.encode(self.model.prepare_range_crops(
+            range_image, cam.hfov_deg, cam.yaw_deg, self._cfg.retrieval.query_crops))
 
     def encode_disparity(self, disparity: np.ndarray) -> np.ndarray:
         """(H, W) unscaled camera disparity -> (D,) descriptor."""

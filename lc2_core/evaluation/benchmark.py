@@ -82,8 +82,7 @@ class Benchmark:
         return {"db_session": self.db_session, "query_session": self.query_session,
                 "threshold_m": threshold_m, "scenarios": main["scenarios"],
                 "baselines": main["baselines"], "by_direction": main["by_direction"],
-                "model": {"name": self.model_name,
-                                                          "sha256": self.model_sha256},
+                "model": {"name": self.model_name, "sha256": self.model_sha256},
                 "by_threshold": {f"{th:g}": block(th) for th in sorted(self.results)}}
 
 

@@ -12,7 +12,14 @@ Public API::
 
 from __future__ import annotations
 
-from lc2_core.model.encoder import MODALITIES, Encoder, LC2Model, build_model, pick_device
+from lc2_core.model.encoder import (
+    MODALITIES,
+    Encoder,
+    LC2Model,
+    build_model,
+    crop_offsets_deg,
+    pick_device,
+)
 from lc2_core.model.errors import EvaluationError, ModelError, TrainError
 from lc2_core.model.io import default_model_path, load_model, read_model_config, save_model
 
@@ -24,6 +31,7 @@ __all__ = [
     "ModelError",
     "TrainError",
     "build_model",
+    "crop_offsets_deg",
     "default_model_path",
     "load_model",
     "pick_device",

@@ -33,10 +33,17 @@ from lc2_core.model.errors import ModelError
 from lc2_core.model.pooling import GeM, NetVLAD
 from lc2_core.projection import crop_fov
 
-__all__ = ["MODALITIES", "Encoder", "LC2Model", "build_model", "pick_device"]
+__all__ = ["MODALITIES", "Encoder", "LC2Model", "build_model", "crop_offsets_deg",
+           "pick_device"]
 
 MODALITIES = ("range", "disparity")
 log = logging.getLogger(__name__)
+
+
+def crop_offsets_deg(count: int) -> np.ndarray:
+    """Yaw offsets (degrees, from the camera's yaw) of the ``count`` FoV crops of one LiDAR
+    query: ``0, 360/count, ...`` (2 = ahead and behind)."""
+    return np.arange(count) * 360.0 / count
 
 
 def pick_device(choice: str) -> torch.device:
@@ -236,6 +243,13 @@ class LC2Model(nn.Module):
         crop = crop_fov(img, camera_hfov_deg, camera_yaw_deg)
         small = resize_masked(crop, *self.input_shape)
         return normalised_disparity(small, self.depth)
+
+    def prepare_range_crops(self, range_image: np.ndarray, camera_hfov_deg: float,
+                            camera_yaw_deg: float, count: int) -> np.ndarray:
+        """(count, h, w) network inputs of one panorama's crops at the camera yaw plus
+        :func:`crop_offsets_deg` (the crops a LiDAR query is matched through)."""
+        return np.stack([self.prepare_range(range_image, camera_hfov_deg, camera_yaw_deg + off)
+                         for off in crop_offsets_deg(count)])
 
     def prepare_disparity(self, disparity: np.ndarray) -> np.ndarray:
         """A camera's unscaled disparity (any resolution) to the network input.

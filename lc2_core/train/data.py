@@ -16,11 +16,11 @@ from tqdm import tqdm
 
 from lc2_core.dataset import CameraModel, Dataset
 from lc2_core.geometry import yaw_of
-from lc2_core.model.encoder import LC2Model
+from lc2_core.model.encoder import LC2Model, crop_offsets_deg
 from lc2_core.model.errors import TrainError
 from lc2_core.sensors import LidarModel
 
-__all__ = ["Places", "camera_yaw_deg", "disparity_rows", "load_places", "range_inputs"]
+__all__ = ["Places", "camera_yaw_deg", "disparity_rows", "load_places"]
 
 
 def camera_yaw_deg(camera: CameraModel) -> float:
@@ -83,12 +83,6 @@ class Places:
                                                   + self.crop_yaw_deg[crop])
 
 
-def range_inputs(model: LC2Model, range_image: np.ndarray, hfov_deg: float,
-                 yaws_deg: np.ndarray) -> np.ndarray:
-    """Network inputs (C, h, w) of one range panorama cropped at several yaws."""
-    return np.stack([model.prepare_range(range_image, hfov_deg, float(y)) for y in yaws_deg])
-
-
 def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int = 1,
                 max_x_m: float = 0.0, min_x_m: float | None = None, max_places: int = 0,
                 progress: bool = True) -> Places:
@@ -109,7 +103,7 @@ def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int
     """
     cam_yaw0 = camera_yaw_deg(ds.camera)
     hfov = ds.camera.hfov_deg
-    offsets = np.arange(crops) * 360.0 / crops
+    offsets = crop_offsets_deg(crops)
     cols: dict[str, list[np.ndarray]] = {k: [] for k in (
         "session", "image", "scan", "cam_xy", "cam_yaw", "lidar_xy", "lidar_yaw",
         "disparity", "ranges")}
@@ -129,7 +123,7 @@ def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int
         for i in tqdm(idx, desc=f"prepare {name}", disable=not progress, leave=False):
             disp.append(model.prepare_disparity(np.asarray(s.disparity[i])))
             pano = np.asarray(s.range_images[s.image_scan_index[i]], dtype=np.float32)
-            rng.append(range_inputs(model, pano, hfov, cam_yaw0 + offsets))
+            rng.append(model.prepare_range_crops(pano, hfov, cam_yaw0, crops))
         h, w = model.input_shape
         cols["session"].append(np.full(idx.size, name, dtype=object).astype(str))
         cols["image"].append(idx)
