@@ -227,8 +227,8 @@ class _Rig:
 
     def close(self) -> None:
         if self.spinner is not None:
-            self.spinner.shutdown(timeout_sec=2.0)
-        self.probe_spinner.shutdown(timeout_sec=2.0)
+            self.spinner.shutdown()
+        self.probe_spinner.shutdown()
         for node in self.nodes.values():
             node.destroy_node()
         if self.proc is not None:

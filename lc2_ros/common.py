@@ -13,6 +13,9 @@ SIGTERM or an external shutdown destroy the node and shut down. A node that cann
 
 from __future__ import annotations
 
+import contextlib
+import faulthandler
+import io
 import sys
 import threading
 import traceback
@@ -178,6 +181,8 @@ def run_node(factory: Callable[[], Lc2Node], args: Sequence[str] | None = None) 
     Returns:
         0 after a normal shutdown, 1 when the node could not start.
     """
+    with contextlib.suppress(AttributeError, ValueError, io.UnsupportedOperation):
+        faulthandler.enable()  # a crash in native code prints every thread's stack
     use_shipped_profile()
     rclpy.init(args=list(args) if args is not None else sys.argv)
     node: Lc2Node | None = None

@@ -10,11 +10,11 @@ Two modes, the same nodes, parameters and remaps:
   The children run in their own session and get SIGTERM when the launcher dies
   (``PR_SET_PDEATHSIG``), so none is left behind even if the launcher is killed.
 
-Ctrl-C or SIGTERM stops everything: in one process rclpy's signal handler shuts the context
-down and the executor returns; with processes the launcher forwards SIGINT, waits
-``grace_s`` and then terminates / kills what is left. A node that cannot start (bad
-parameter, missing model or database) is a one-line fatal error and stops the launch with
-status 1.
+Ctrl-C or SIGTERM stops everything: in one process the signal sets a flag and the stop runs
+in order (spin loops end, nodes save and close, the context goes last); with processes the
+launcher forwards SIGINT, waits ``grace_s`` and then terminates / kills what is left. A
+node that cannot start (bad parameter, missing model or database) is a one-line fatal error
+and stops the launch with status 1.
 
 The parameters file defaults to the shipped ``config/lc2.yaml`` (``/**: ros__parameters``,
 so it configures every node); remaps are ``from:=to`` pairs applied to all nodes.
@@ -135,12 +135,17 @@ class NodeSpinner:
                 ex.add_node(node)
         self.threads: list[threading.Thread] = []
         self.error: BaseException | None = None
+        self.poll_s = 0.25  # how often a spin loop looks at the stop flag when idle
+        self._stop = threading.Event()
 
     def _spin(self, executor: Any) -> None:
         from rclpy.executors import ExternalShutdownException, ShutdownException
 
         try:
-            executor.spin()
+            # our own loop, not executor.spin(): shutdown() must see this loop end before
+            # the executor's guard conditions and the nodes are destroyed under it
+            while not self._stop.is_set() and self.context.ok():
+                executor.spin_once(timeout_sec=self.poll_s)
         except (ExternalShutdownException, ShutdownException, KeyboardInterrupt):
             pass
         except BaseException as exc:  # re-raised by spin() in the caller's thread
@@ -154,24 +159,43 @@ class NodeSpinner:
             thread.start()
             self.threads.append(thread)
 
-    def spin(self) -> None:
-        """Spin until the context shuts down (Ctrl-C / SIGTERM) or an executor fails.
+    def spin(self, stop: threading.Event | None = None) -> None:
+        """Spin until ``stop`` is set, the context shuts down, or an executor fails.
 
         Raises:
             Exception: what an executor's callback raised out of ``spin``.
         """
         self.start()
-        while self.context.ok() and all(t.is_alive() for t in self.threads):
+        while (self.context.ok() and not (stop is not None and stop.is_set())
+               and all(t.is_alive() for t in self.threads)):
             time.sleep(0.05)
         if self.error is not None:
             raise self.error
 
-    def shutdown(self, timeout_sec: float = 2.0) -> None:
-        """Stop the executors and wait for their threads."""
+    def shutdown(self, timeout_sec: float = 10.0) -> bool:
+        """Stop the spin loops, wait for their threads, then shut the executors down.
+
+        The order matters: rclpy's ``Executor.shutdown`` destroys the executor's guard
+        conditions without waiting for a spin in another thread, and destroying them (or
+        the nodes) while that thread still waits on them can crash the process (a SIGSEGV at
+        the stop of a live run was seen in CI).
+
+        Returns:
+            True when every thread ended within ``timeout_sec``; False when a callback is
+            still running (its executor and nodes must then be left alone).
+        """
+        self._stop.set()
         for ex in self.executors:
-            ex.shutdown(timeout_sec=timeout_sec)
+            with contextlib.suppress(Exception):  # its guard may be gone with the context
+                ex.wake()
+        end = time.monotonic() + timeout_sec
         for thread in self.threads:
-            thread.join(timeout_sec)
+            thread.join(max(0.0, end - time.monotonic()))
+        if any(t.is_alive() for t in self.threads):
+            return False
+        for ex in self.executors:
+            ex.shutdown(timeout_sec=0)
+        return True
 
 
 def run_in_process(params_file: str | Path | None = None, remaps: Sequence[str] = (),
@@ -184,7 +208,7 @@ def run_in_process(params_file: str | Path | None = None, remaps: Sequence[str] 
     """
     import rclpy
     from rclpy.context import Context
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.logging import get_logger
     from rclpy.signals import SignalHandlerOptions
 
     if executor not in EXECUTORS:
@@ -192,34 +216,38 @@ def run_in_process(params_file: str | Path | None = None, remaps: Sequence[str] 
     args = ros_arguments(params_file, remaps, extra)
     use_shipped_profile()
     context = Context()
+    # Ctrl-C / SIGTERM only set a flag: the stop then runs in order in this thread (spin
+    # loops end, nodes close and are destroyed, the context shuts down last) instead of
+    # rclpy's handler shutting the context down under callbacks running in other threads.
     rclpy.init(args=["lc2-launch", *args], context=context,
-               signal_handler_options=SignalHandlerOptions.ALL)
+               signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set())
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    logger = get_logger("lc2.launch")
     nodes: list[Any] = []
     spinner: NodeSpinner | None = None
     try:
         nodes = create_nodes(context)
         spinner = NodeSpinner(nodes, context, executor, threads)
-        rclpy.logging.get_logger("lc2.launch").info(
-            f"running {', '.join(n.get_name() for n in nodes)} in one process "
-            f"(executor {executor})")
-        spinner.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        logger.info(f"running {', '.join(n.get_name() for n in nodes)} in one process "
+                    f"(executor {executor})")
+        spinner.spin(stop)
     except Lc2Error as exc:
-        rclpy.logging.get_logger("lc2.launch").fatal(f"cannot start: {exc}")
+        logger.fatal(f"cannot start: {exc}")
         return 1
-    except Exception:
-        if context.ok():
-            raise
-        # Ctrl-C / SIGTERM during start-up shut the context down under a node being built
-        rclpy.logging.get_logger("lc2.launch").info("interrupted while starting")
     finally:
-        if spinner is not None:
-            spinner.shutdown(timeout_sec=2.0)
+        if spinner is not None and not spinner.shutdown(timeout_sec=10.0):
+            # a callback still runs: destroying its node under it would crash the process
+            logger.error("a callback did not return within 10 s of the stop; exiting "
+                         "without closing the nodes")
+            nodes = []
         for node in nodes:
             node.close()
             node.destroy_node()
         context.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0
 
 

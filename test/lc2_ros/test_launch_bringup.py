@@ -105,6 +105,24 @@ def test_launch_comes_up_and_stops_cleanly(ros: Any, tmp_path: Path, tiny_model_
     assert not [p for p in children if _alive(p)], "node processes left behind"
 
 
+def test_launch_stopped_while_starting_exits_cleanly(tmp_path: Path, tiny_model_dir: Path,
+                                                     tiny_database: Path) -> None:
+    """SIGTERM while the nodes are still being built: a clean exit 0, no traceback."""
+    proc = _launch(_params_file(tmp_path, tiny_model_dir, tiny_database))
+    try:
+        seen = [proc.stdout.readline() for _ in range(1)]
+        while "range_image_node" not in seen[-1] and seen[-1] and len(seen) < 20:
+            seen.append(proc.stdout.readline())  # until the first node is up
+        assert "range_image_node" in seen[-1], seen
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out[-3000:]
+    assert "Traceback" not in out
+
+
 def test_launch_with_a_bad_parameter_fails_with_one_line(tmp_path: Path, tiny_model_dir: Path,
                                                          tiny_database: Path) -> None:
     params = _params_file(tmp_path, tiny_model_dir, tiny_database)
@@ -152,3 +170,55 @@ def test_node_main_with_a_bad_parameter_exits_1_with_one_line() -> None:
     lines = [ln for ln in (proc.stdout + proc.stderr).splitlines() if ln.strip()]
     assert len(lines) == 1, lines
     assert "keyframe.distance_m: -1.0 is out of range (must be >= 0.0)" in lines[0]
+
+
+def test_node_spinner_waits_for_a_running_callback(rclpy_context: Any) -> None:
+    """shutdown() returns only after the callback in flight ends; then nodes can go."""
+    import threading
+
+    from rclpy.node import Node
+
+    from lc2_ros.launcher import NodeSpinner
+
+    node = Node("slow_node", context=rclpy_context)
+    entered, finished = threading.Event(), threading.Event()
+
+    def slow() -> None:
+        entered.set()
+        time.sleep(0.6)
+        finished.set()
+
+    node.create_timer(0.01, slow)
+    spinner = NodeSpinner([node], rclpy_context, "per_node")
+    spinner.start()
+    assert entered.wait(5.0)
+    assert not spinner.shutdown(timeout_sec=0.05)  # still inside slow(): not torn down
+    assert spinner.shutdown(timeout_sec=5.0)
+    assert finished.is_set()
+    assert not any(t.is_alive() for t in spinner.threads)
+    node.destroy_node()
+
+
+def test_node_spinner_stops_and_restarts_many_times(rclpy_context: Any) -> None:
+    """Repeated spin / stop / destroy cycles with busy timers neither hang nor crash."""
+    from rclpy.node import Node
+
+    from lc2_ros.launcher import NodeSpinner
+
+    ticks = [0]
+
+    def tick() -> None:
+        ticks[0] += 1
+
+    for cycle in range(20):
+        ticks[0] = 0
+        nodes = [Node(f"busy_{cycle}_{i}", context=rclpy_context) for i in range(3)]
+        for node in nodes:
+            node.create_timer(0.001, tick)
+        spinner = NodeSpinner(nodes, rclpy_context, "per_node")
+        spinner.start()
+        time.sleep(0.02)
+        assert spinner.shutdown(timeout_sec=5.0)
+        for node in nodes:
+            node.destroy_node()
+        assert ticks[0] > 0
