@@ -34,7 +34,7 @@ def _full_run() -> dict[str, Any]:
         out = Path(tmp) / "ds"
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "lc2_core.cli.main", "sim", "--out", str(out),
+        subprocess.run([sys.executable, "-m", "lc2_core.cli", "sim", "--out", str(out),
                         "--quiet"], check=True, capture_output=True)
         wall = time.perf_counter() - t0
         after = resource.getrusage(resource.RUSAGE_CHILDREN)

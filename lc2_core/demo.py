@@ -152,8 +152,7 @@ def cached_database(cfg: Config, dataset: Path, session: str, cache_dir: str | P
 
 def _cli(*args: str) -> list[str]:
     """``lc2 ARGS`` with this interpreter (no console script on PATH needed)."""
-    return [sys.executable, "-c", "import sys; from lc2_core.cli.main import main; "
-            "sys.exit(main())", *args]
+    return [sys.executable, "-m", "lc2_core.cli", *args]
 
 
 class _Proc:

@@ -54,7 +54,7 @@ def _alive(pid: int) -> bool:
 
 
 def _launch(params: Path, *extra: str) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", "lc2_core.cli.main", "launch",
+    return subprocess.Popen([sys.executable, "-m", "lc2_core.cli", "launch",
                              "--params-file", str(params), *extra], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 

@@ -142,7 +142,7 @@ def test_record_signal_leaves_a_complete_bag(rclpy_context, tmp_path, sig):
 
     out = tmp_path / "sig"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "lc2_core.cli.main", "record", "--topics", "/lc2_test/chatter",
+        [sys.executable, "-m", "lc2_core.cli", "record", "--topics", "/lc2_test/chatter",
          "--out", str(out)], cwd=ROOT, env=dict(os.environ), stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True)
     node = rclpy.create_node("lc2_test_talker", context=rclpy_context)
