@@ -174,6 +174,10 @@ class RetrievalConfig:
                           "ahead and behind (a street is driven both ways); 1 = only the "
                           "camera yaw. Used by the nodes, lc2 offline and lc2 eval.",
                           ge=1, le=64)
+    query_jitter_deg: float = _p(5.0, "Each query crop also at +- this yaw (3 crops per "
+                                 "query_crops): the query's heading relative to the image is "
+                                 "not exact (lanes, curves). 0 = no extra crops.",
+                                 ge=0.0, le=45.0)
 
 
 @dataclass(frozen=True)

@@ -225,13 +225,15 @@ class EncoderStage:
         self.model = model if model is not None else load_model(weights, cfg.model)
 
     def warmup(self) -> None:
-        """Encode blank inputs of the batch shapes the stage uses (a range query's
-        ``retrieval.query_crops`` crops, one disparity), so inference-path selection
-        (``auto``, per batch shape) and lazy initialisation happen at start, not on the
-        first real message."""
+        """Encode blank inputs of the batch shapes the stage uses (a range query's crops,
+        one disparity), so inference-path selection (``auto``, per batch shape) and lazy
+        initialisation happen at start, not on the first real message."""
+        from lc2_core.model import crop_offsets_deg
+
         blank = np.zeros(self.model.input_shape, dtype=np.float32)
-        self.model.range_encoder.encode(np.repeat(blank[None], self._cfg.retrieval.query_crops,
-                                                  axis=0))
+        r = self._cfg.retrieval
+        self.model.range_encoder.encode(np.repeat(
+            blank[None], crop_offsets_deg(r.query_crops, r.query_jitter_deg).size, axis=0))
         self.model.disparity_encoder.encode(blank[None])
 
     @property
@@ -241,10 +243,10 @@ class EncoderStage:
 
     def encode_range(self, range_image: np.ndarray) -> np.ndarray:
         """(H, W) range image in metres -> (C, D) descriptors of its C camera-FoV crops
-        (``retrieval.query_crops``; crop k at the camera yaw + k * 360 / C degrees)."""
-        cam = self._cfg.camera
+        (``retrieval.query_crops`` and ``query_jitter_deg``, :func:`crop_offsets_deg`)."""
+        cam, r = self._cfg.camera, self._cfg.retrieval
         return self.model.range_encoder.encode(self.model.prepare_range_crops(
-            range_image, cam.hfov_deg, cam.yaw_deg, self._cfg.retrieval.query_crops))
+            range_image, cam.hfov_deg, cam.yaw_deg, r.query_crops, r.query_jitter_deg))
 
     def encode_disparity(self, disparity: np.ndarray) -> np.ndarray:
         """(H, W) unscaled camera disparity -> (D,) descriptor."""

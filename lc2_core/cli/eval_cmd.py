@@ -70,6 +70,7 @@ def run_recall(args: argparse.Namespace) -> int:
                           thresholds_m=thresholds, max_n=cfg.eval.max_n,
                           batch_size=cfg.eval.batch_size,
                           crops=cfg.retrieval.query_crops,
+                          jitter_deg=cfg.retrieval.query_jitter_deg,
                           scancontext=not args.no_scancontext, plot_dir=plots)
     doc = bench.to_json(float(args.threshold))
     atomic_write_json(args.json, doc)

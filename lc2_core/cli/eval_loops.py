@@ -77,7 +77,8 @@ def run_loops(args: argparse.Namespace) -> int:
 
         model = load_model(args.model or (cfg.model.weights or None), cfg.model)
         cands = model_candidates(ds, model, args.session, args.db_session,
-                                 top_k=cfg.pose_graph.loop_top_k, crops=cfg.retrieval.query_crops)
+                                 top_k=cfg.pose_graph.loop_top_k, crops=cfg.retrieval.query_crops,
+                                 jitter_deg=cfg.retrieval.query_jitter_deg)
         source = f"encoder {model.name}"
     odom = s.odom
     drift = {k: v for k, v in (("odom_heading_error_deg", args.odom_heading_error_deg),

@@ -135,7 +135,7 @@ def _scan_contexts(ds: Dataset, session: str, places: Places) -> np.ndarray:
 
 def run_benchmark(ds: Dataset, model: LC2Model, db_session: str, query_session: str, *,
                   thresholds_m: list[float], max_n: int = 25, batch_size: int = 32,
-                  crops: int = 2, scancontext: bool = True,
+                  crops: int = 2, jitter_deg: float = 0.0, scancontext: bool = True,
                   plot_dir: str | Path | None = None, progress: bool = True) -> Benchmark:
     """Encode both sessions and compute the metrics of every scenario and threshold.
 
@@ -147,7 +147,7 @@ def run_benchmark(ds: Dataset, model: LC2Model, db_session: str, query_session: 
         max_n: length of the recall@N curves.
         batch_size: images per forward pass.
         crops: FoV crops per LiDAR panorama; a 3D view meets another through its best crop
-            (1 = only the crop at the camera yaw).
+            (1 = only the crop at the camera yaw); ``jitter_deg`` adds each at +- that yaw.
         scancontext: also run the Scan Context 3D-3D baseline.
         plot_dir: write ``recall_<db>_<query>_<th>m.png`` there (None = no plots).
         progress: progress bars while preparing inputs.
@@ -161,8 +161,10 @@ def run_benchmark(ds: Dataset, model: LC2Model, db_session: str, query_session: 
         if name not in ds.sessions:
             raise EvaluationError(f"no session {name!r} in {ds.path}; sessions: "
                                   f"{', '.join(ds.sessions)}")
-    db = load_places(ds, [db_session], model, crops=crops, progress=progress)
-    q = load_places(ds, [query_session], model, crops=crops, progress=progress)
+    db = load_places(ds, [db_session], model, crops=crops, jitter_deg=jitter_deg,
+                     progress=progress)
+    q = load_places(ds, [query_session], model, crops=crops, jitter_deg=jitter_deg,
+                    progress=progress)
     dbv, qv = _views(model, db, batch_size), _views(model, q, batch_size)
     sc_dist = None
     if scancontext:

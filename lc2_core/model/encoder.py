@@ -40,10 +40,14 @@ MODALITIES = ("range", "disparity")
 log = logging.getLogger(__name__)
 
 
-def crop_offsets_deg(count: int) -> np.ndarray:
-    """Yaw offsets (degrees, from the camera's yaw) of the ``count`` FoV crops of one LiDAR
-    query: ``0, 360/count, ...`` (2 = ahead and behind)."""
-    return np.arange(count) * 360.0 / count
+def crop_offsets_deg(count: int, jitter_deg: float = 0.0) -> np.ndarray:
+    """Yaw offsets (degrees, from the camera's yaw) of the FoV crops of one LiDAR query:
+    ``0, 360/count, ...`` (2 = ahead and behind), each followed by itself +- ``jitter_deg``
+    when that is not 0 (``3 * count`` crops; crop 0 stays at the camera yaw)."""
+    base = np.arange(count) * 360.0 / count
+    if not jitter_deg:
+        return base
+    return (base[:, None] + np.array([0.0, jitter_deg, -jitter_deg])[None]).ravel()
 
 
 def pick_device(choice: str) -> torch.device:
@@ -245,11 +249,13 @@ class LC2Model(nn.Module):
         return normalised_disparity(small, self.depth)
 
     def prepare_range_crops(self, range_image: np.ndarray, camera_hfov_deg: float,
-                            camera_yaw_deg: float, count: int) -> np.ndarray:
-        """(count, h, w) network inputs of one panorama's crops at the camera yaw plus
-        :func:`crop_offsets_deg` (the crops a LiDAR query is matched through)."""
+                            camera_yaw_deg: float, count: int, jitter_deg: float = 0.0
+                            ) -> np.ndarray:
+        """(C, h, w) network inputs of one panorama's crops at the camera yaw plus
+        :func:`crop_offsets_deg` ``(count, jitter_deg)`` (the crops a LiDAR query is
+        matched through)."""
         return np.stack([self.prepare_range(range_image, camera_hfov_deg, camera_yaw_deg + off)
-                         for off in crop_offsets_deg(count)])
+                         for off in crop_offsets_deg(count, jitter_deg)])
 
     def prepare_disparity(self, disparity: np.ndarray) -> np.ndarray:
         """A camera's unscaled disparity (any resolution) to the network input.

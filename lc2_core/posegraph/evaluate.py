@@ -158,7 +158,8 @@ def gt_candidates(ds: Any, session: str, db_session: str, *, false_ratio: float,
 
 
 def model_candidates(ds: Any, model: Any, session: str, db_session: str, *, top_k: int = 1,
-                     crops: int = 2, batch_size: int = 32) -> list[LoopCandidate]:
+                     crops: int = 2, jitter_deg: float = 0.0, batch_size: int = 32
+                     ) -> list[LoopCandidate]:
     """Candidates from the encoders: the 3D-2D retrieval of lc2's relocalizer.
 
     Each image of ``session`` is a query: its simultaneous scan's range crops are encoded and
@@ -168,7 +169,7 @@ def model_candidates(ds: Any, model: Any, session: str, db_session: str, *, top_
     from lc2_core.evaluation.benchmark import scenario_distances
     from lc2_core.train.data import load_places
 
-    qp = load_places(ds, [session], model, crops=crops)
+    qp = load_places(ds, [session], model, crops=crops, jitter_deg=jitter_deg)
     dp = load_places(ds, [db_session], model, crops=1)
     p, c, h, w = qp.ranges.shape
     qd = model.range_encoder.encode(qp.ranges.reshape(p * c, h, w).astype(np.float32),

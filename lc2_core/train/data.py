@@ -84,15 +84,16 @@ class Places:
 
 
 def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int = 1,
-                max_x_m: float = 0.0, min_x_m: float | None = None, max_places: int = 0,
-                progress: bool = True) -> Places:
+                jitter_deg: float = 0.0, max_x_m: float = 0.0, min_x_m: float | None = None,
+                max_places: int = 0, progress: bool = True) -> Places:
     """Read every place of ``sessions`` and prepare its network inputs.
 
     Args:
         ds: the dataset.
         sessions: session names.
         model: gives the preprocessing (input size, depth domain, disparity rows).
-        crops: range crops per place: yaws ``0, 360/crops, ...`` from the camera's yaw.
+        crops: range crops per place: yaws ``0, 360/crops, ...`` from the camera's yaw,
+            each also at +- ``jitter_deg`` when that is not 0 (:func:`crop_offsets_deg`).
         max_x_m: keep places whose camera x is below this (0 = all); ``min_x_m`` keeps
             those at or above it (the complementary hold-out).
         max_places: at most this many places per session, evenly spaced (0 = all).
@@ -103,7 +104,7 @@ def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int
     """
     cam_yaw0 = camera_yaw_deg(ds.camera)
     hfov = ds.camera.hfov_deg
-    offsets = crop_offsets_deg(crops)
+    offsets = crop_offsets_deg(crops, jitter_deg)
     cols: dict[str, list[np.ndarray]] = {k: [] for k in (
         "session", "image", "scan", "cam_xy", "cam_yaw", "lidar_xy", "lidar_yaw",
         "disparity", "ranges")}
@@ -123,7 +124,7 @@ def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int
         for i in tqdm(idx, desc=f"prepare {name}", disable=not progress, leave=False):
             disp.append(model.prepare_disparity(np.asarray(s.disparity[i])))
             pano = np.asarray(s.range_images[s.image_scan_index[i]], dtype=np.float32)
-            rng.append(model.prepare_range_crops(pano, hfov, cam_yaw0, crops))
+            rng.append(model.prepare_range_crops(pano, hfov, cam_yaw0, crops, jitter_deg))
         h, w = model.input_shape
         cols["session"].append(np.full(idx.size, name, dtype=object).astype(str))
         cols["image"].append(idx)
@@ -135,7 +136,7 @@ def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int
         cols["lidar_xy"].append(lid[idx, :2, 3])
         cols["lidar_yaw"].append(yaw_of(lid[idx]))
         cols["disparity"].append(np.asarray(disp, dtype=np.float16).reshape(-1, h, w))
-        cols["ranges"].append(np.asarray(rng, dtype=np.float16).reshape(-1, crops, h, w))
+        cols["ranges"].append(np.asarray(rng, dtype=np.float16).reshape(-1, offsets.size, h, w))
     out = {k: np.concatenate(v) for k, v in cols.items()}
     if out["image"].size == 0:
         raise TrainError(f"no places in sessions {sessions} (max_x_m={max_x_m})")

@@ -54,20 +54,21 @@ def test_encoder_node_descriptors_equal_the_core(ros: Any, tiny_model_dir: Path)
     pub.publish(array_to_image(img, make_header(7 * S + 5, "os_lidar"), "32FC1"))
     assert ros.spin_until(lambda: len(out) == 1)
     msg = out[0]
-    # one row per FoV crop (retrieval.query_crops: ahead and behind)
-    assert (msg.encoding, msg.height, msg.width) == ("32FC1", 2, 64)
+    # one row per FoV crop (retrieval.query_crops 2: ahead and behind, each also at +- 5 deg)
+    assert (msg.encoding, msg.height, msg.width) == ("32FC1", 6, 64)
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (7, 5)
     assert msg.header.frame_id == "os_lidar"
     stage = EncoderStage(_cfg(tiny_model_dir))
     ref = stage.encode_range(img)
     np.testing.assert_allclose(image_to_array(msg), ref, atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(ref, axis=1), 1.0, atol=1e-5)
-    # row k is the crop at the camera yaw + k * 180 deg
+    # row k is the crop at the camera yaw + 0, 5, -5, 180, 185, 175 deg
     model, cam = stage.model, Config().camera
-    behind = model.range_encoder.encode(model.prepare_range(img, cam.hfov_deg,
-                                                            cam.yaw_deg + 180.0)[None])[0]
-    np.testing.assert_allclose(ref[1], behind, atol=1e-6)
-    assert np.abs(ref[0] - ref[1]).max() > 1e-3
+    for k, off in enumerate((0.0, 5.0, -5.0, 180.0, 185.0, 175.0)):
+        one = model.range_encoder.encode(model.prepare_range(img, cam.hfov_deg,
+                                                             cam.yaw_deg + off)[None])[0]
+        np.testing.assert_allclose(ref[k], one, atol=1e-6)
+    assert np.abs(ref[0] - ref[3]).max() > 1e-3
 
 
 @pytest.mark.parametrize(("case", "reason"), [("mono8", "wrong_encoding"),
@@ -111,13 +112,16 @@ def test_encoder_warmup_selects_paths_for_the_query_batch(tiny_model_dir: Path) 
     """``auto`` times the paths per batch shape: the warm-up covers a query's crops, so the
     first real range image does not pay for the selection."""
     cfg = _cfg(tiny_model_dir)
-    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, inference="auto"),
-                              retrieval=dataclasses.replace(cfg.retrieval, query_crops=3))
-    stage = EncoderStage(cfg)
-    stage.warmup()
-    h, w = stage.model.input_shape
-    assert (3, h, w) in stage.model.range_encoder._paths
-    assert (1, h, w) in stage.model.disparity_encoder._paths
+    for crops, jitter, batch in ((3, 0.0, 3), (2, 5.0, 6)):
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, inference="auto"),
+                                  retrieval=dataclasses.replace(
+                                      cfg.retrieval, query_crops=crops, query_jitter_deg=jitter))
+        stage = EncoderStage(cfg)
+        stage.warmup()
+        h, w = stage.model.input_shape
+        assert set(stage.model.range_encoder._paths) == {(batch, h, w)}
+        assert (1, h, w) in stage.model.disparity_encoder._paths
+        assert stage.encode_range(np.full((16, 512), 8.0, np.float32)).shape[0] == batch
 
 
 def test_encoder_node_missing_model_is_one_clear_error(rclpy_context: Any,

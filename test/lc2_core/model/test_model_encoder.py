@@ -13,6 +13,7 @@ from lc2_core.config import ModelConfig
 from lc2_core.model import (
     ModelError,
     build_model,
+    crop_offsets_deg,
     default_model_path,
     load_model,
     read_model_config,
@@ -100,6 +101,19 @@ def test_prepare_range_crops_camera_fov() -> None:
     assert half.max() > half.min()
     pano[:, :] = 0.0
     assert not model.prepare_range(pano, 90.0, 0.0).any()
+
+
+def test_crop_offsets_with_jitter() -> None:
+    np.testing.assert_allclose(crop_offsets_deg(2), [0.0, 180.0])
+    np.testing.assert_allclose(crop_offsets_deg(2, 5.0), [0.0, 5.0, -5.0, 180.0, 185.0, 175.0])
+    model = build_model(ModelConfig(input_height=8, input_width=16))
+    pano = np.random.default_rng(0).uniform(2.0, 30.0, (8, 256)).astype(np.float32)
+    crops = model.prepare_range_crops(pano, 90.0, 0.0, 2, 5.0)
+    assert crops.shape == (6, 8, 16)
+    # each crop is the single crop at its yaw; crop 0 stays at the camera yaw
+    for k, yaw in enumerate([0.0, 5.0, -5.0, 180.0, 185.0, 175.0]):
+        np.testing.assert_array_equal(crops[k], model.prepare_range(pano, 90.0, yaw))
+    assert not np.array_equal(crops[1], crops[0])
 
 
 def test_prepare_disparity_is_scale_free_and_resizes() -> None:
