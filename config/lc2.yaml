@@ -57,7 +57,7 @@
       max_distance: 0.0  # Candidates with descriptor distance above this are dropped; 0 = keep all. [>= 0.0]
       radius_m: 0.0  # Only geotags within this radius of a position prior; 0 = off. [>= 0.0]
       query_crops: 2  # FoV crops per LiDAR query (yaws 360/n apart from the camera's); each database entry meets the query through its best crop. 2 = ahead and behind (a street is driven both ways); 1 = only the camera yaw. Used by the nodes, lc2 offline and lc2 eval. [>= 1, <= 64]
-      query_jitter_deg: 5.0  # Each query crop also at +- this yaw (3 crops per query_crops): the query's heading relative to the image is not exact (lanes, curves). 0 = no extra crops. [>= 0.0, <= 45.0]
+      query_jitter_deg: 0.0  # Each query crop also at +- this yaw (3 crops per query_crops, 3x the encoder time): the query's heading relative to the image is not exact (lanes, curves); 5 gave +0.015 / +0.019 top-1 on the benchmark, +0 / +0.005 on the validation town, nothing online (README). 0 = no extra crops. [>= 0.0, <= 45.0]
     keyframe:  # Which scans become keyframes.
       distance_m: 1.0  # Travelled distance between keyframes. [>= 0.0]
       time_s: 0.0  # Also a keyframe after this much time; 0 = distance only. [>= 0.0]

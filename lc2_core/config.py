@@ -174,9 +174,11 @@ class RetrievalConfig:
                           "ahead and behind (a street is driven both ways); 1 = only the "
                           "camera yaw. Used by the nodes, lc2 offline and lc2 eval.",
                           ge=1, le=64)
-    query_jitter_deg: float = _p(5.0, "Each query crop also at +- this yaw (3 crops per "
-                                 "query_crops): the query's heading relative to the image is "
-                                 "not exact (lanes, curves). 0 = no extra crops.",
+    query_jitter_deg: float = _p(0.0, "Each query crop also at +- this yaw (3 crops per "
+                                 "query_crops, 3x the encoder time): the query's heading "
+                                 "relative to the image is not exact (lanes, curves); 5 gave "
+                                 "+0.015 / +0.019 top-1 on the benchmark, +0 / +0.005 on the "
+                                 "validation town, nothing online (README). 0 = no extra crops.",
                                  ge=0.0, le=45.0)
 
 

@@ -47,18 +47,20 @@ def _cfg(model: Path, db: Path | None = None) -> Config:
 
 def test_encoder_node_descriptors_equal_the_core(ros: Any, tiny_model_dir: Path) -> None:
     ros.add(EncoderNode(context=ros.context, namespace=ros.ns,
-        parameter_overrides=_params(tiny_model_dir)))
+        parameter_overrides=_params(tiny_model_dir, **{"retrieval.query_jitter_deg": 5.0})))
     out = ros.collect(Image, "lc2/descriptor")
     pub = ros.publisher(Image, "lc2/range_image")
     img = _range_image()
     pub.publish(array_to_image(img, make_header(7 * S + 5, "os_lidar"), "32FC1"))
     assert ros.spin_until(lambda: len(out) == 1)
     msg = out[0]
-    # one row per FoV crop (retrieval.query_crops 2: ahead and behind, each also at +- 5 deg)
+    # one row per FoV crop (query_crops 2: ahead and behind; query_jitter_deg 5: each +- 5 deg)
     assert (msg.encoding, msg.height, msg.width) == ("32FC1", 6, 64)
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (7, 5)
     assert msg.header.frame_id == "os_lidar"
-    stage = EncoderStage(_cfg(tiny_model_dir))
+    cfg = _cfg(tiny_model_dir)
+    stage = EncoderStage(dataclasses.replace(
+        cfg, retrieval=dataclasses.replace(cfg.retrieval, query_jitter_deg=5.0)))
     ref = stage.encode_range(img)
     np.testing.assert_allclose(image_to_array(msg), ref, atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(ref, axis=1), 1.0, atol=1e-5)
