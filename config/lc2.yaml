@@ -213,5 +213,6 @@
       replay_rate: 3.0  # Replay speed of the query session (x recorded speed); the report shows what the nodes received and dropped. [> 0.0, <= 100.0]
       drain_timeout_s: 120.0  # After the replay, wait up to this long for the nodes to finish the queued messages. [> 0.0]
       start_timeout_s: 120.0  # Wait up to this long for the nodes to come up. [> 0.0]
+      launch: per_node  # How lc2 launch runs the nodes: an in-process executor (per_node, single, multi: lc2 launch --executor) or processes (lc2 launch --processes). [one of per_node|single|multi|processes]
       loop_true_m: 10.0  # Reports: a loop is true when the keyframe's ground-truth position lies within this distance of the matched geotag. [> 0.0]
       recall: true  # Also run lc2 eval recall (database vs query session) for the recall@N plot.

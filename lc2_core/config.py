@@ -475,6 +475,10 @@ class DemoConfig:
                                 "to finish the queued messages.", gt=0.0)
     start_timeout_s: float = _p(120.0, "Wait up to this long for the nodes to come up.",
                                 gt=0.0)
+    launch: str = _p("per_node", "How lc2 launch runs the nodes: an in-process executor "
+                     "(per_node, single, multi: lc2 launch --executor) or processes (lc2 "
+                     "launch --processes).", choices=("per_node", "single", "multi",
+                                                      "processes"))
     loop_true_m: float = _p(10.0, "Reports: a loop is true when the keyframe's ground-truth "
                             "position lies within this distance of the matched geotag.", gt=0.0)
     recall: bool = _p(True, "Also run lc2 eval recall (database vs query session) for the "

@@ -251,7 +251,8 @@ def run_live(cfg: Config, bag: Path, database: Path, out: Path, *, rate: float,
     """``lc2 launch`` + ``lc2 record`` + ``lc2 replay`` of ``bag`` (``/points`` and ``/odom``).
 
     Args:
-        cfg: the nodes' configuration (:func:`live_params` is applied to it).
+        cfg: the nodes' configuration (:func:`live_params` is applied to it);
+            ``demo.launch`` picks the executor or ``--processes``.
         out: folder for the params file, the recording, the graph and the logs (created;
             must not hold an earlier recording).
         rate: replay speed.
@@ -278,8 +279,10 @@ def run_live(cfg: Config, bag: Path, database: Path, out: Path, *, rate: float,
     procs: dict[str, _Proc] = {}
     diag_json = out / "diagnostics.json"
     try:
-        procs["launch"] = _Proc("launch", _cli("launch", "--params-file", str(params)), logs,
-                                env)
+        mode = cfg.demo.launch
+        how = ["--processes"] if mode == "processes" else ["--executor", mode]
+        procs["launch"] = _Proc("launch", _cli("launch", "--params-file", str(params), *how),
+                                logs, env)
         procs["record"] = _Proc("record", _cli("record", "--topics", *topics, "--out",
                                                str(recording)), logs, env)
         ready = procs["ready"] = _Proc("watch_ready", [
