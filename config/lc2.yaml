@@ -210,7 +210,7 @@
       out_dir: out/demo  # Where the demo writes its report, plots and recordings.
       query_session: night  # Session replayed through the live nodes.
       route_length_m: 600.0  # Length of the demo's drives through the town (replaces sim.route_length_m for the demo; 0 keeps it). [>= 0.0]
-      replay_rate: 3.0  # Replay speed of the query session (x recorded speed); the report shows what the nodes received and dropped. [> 0.0, <= 100.0]
+      replay_rate: 1.0  # Replay speed of the query session (x recorded speed; 1 = real time, so the latencies are a robot's); the report shows what the nodes received and dropped. [> 0.0, <= 100.0]
       drain_timeout_s: 120.0  # After the replay, wait up to this long for the nodes to finish the queued messages. [> 0.0]
       start_timeout_s: 120.0  # Wait up to this long for the nodes to come up. [> 0.0]
       launch: per_node  # How lc2 launch runs the nodes: an in-process executor (per_node, single, multi: lc2 launch --executor) or processes (lc2 launch --processes). [one of per_node|single|multi|processes]

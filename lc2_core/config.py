@@ -468,8 +468,9 @@ class DemoConfig:
     route_length_m: float = _p(600.0, "Length of the demo's drives through the town "
                                "(replaces sim.route_length_m for the demo; 0 keeps it).",
                                ge=0.0)
-    replay_rate: float = _p(3.0, "Replay speed of the query session (x recorded speed); "
-                            "the report shows what the nodes received and dropped.",
+    replay_rate: float = _p(1.0, "Replay speed of the query session (x recorded speed; 1 = "
+                            "real time, so the latencies are a robot's); the report shows "
+                            "what the nodes received and dropped.",
                             gt=0.0, le=100.0)
     drain_timeout_s: float = _p(120.0, "After the replay, wait up to this long for the nodes "
                                 "to finish the queued messages.", gt=0.0)
