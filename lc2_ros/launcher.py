@@ -194,6 +194,12 @@ class NodeSpinner:
         if any(t.is_alive() for t in self.threads):
             return False
         for ex in self.executors:
+            # a MultiThreadedExecutor's pool may still run callbacks after its spin loop
+            # ended; rclpy's own shutdown would not wait for them (see above)
+            tracker = getattr(ex, "_work_tracker", None)
+            if tracker is not None and not tracker.wait(max(0.0, end - time.monotonic())):
+                return False
+        for ex in self.executors:
             ex.shutdown(timeout_sec=0)
         return True
 

@@ -172,15 +172,17 @@ def test_node_main_with_a_bad_parameter_exits_1_with_one_line() -> None:
     assert "keyframe.distance_m: -1.0 is out of range (must be >= 0.0)" in lines[0]
 
 
-def test_node_spinner_waits_for_a_running_callback(rclpy_context: Any) -> None:
-    """shutdown() returns only after the callback in flight ends; then nodes can go."""
+@pytest.mark.parametrize("executor", ["per_node", "single", "multi"])
+def test_node_spinner_waits_for_a_running_callback(rclpy_context: Any, executor: str) -> None:
+    """shutdown() returns only after the callback in flight ends (also one running in a
+    multi-threaded executor's pool); then nodes can go."""
     import threading
 
     from rclpy.node import Node
 
     from lc2_ros.launcher import NodeSpinner
 
-    node = Node("slow_node", context=rclpy_context)
+    node = Node(f"slow_node_{executor}", context=rclpy_context)
     entered, finished = threading.Event(), threading.Event()
 
     def slow() -> None:
@@ -189,7 +191,7 @@ def test_node_spinner_waits_for_a_running_callback(rclpy_context: Any) -> None:
         finished.set()
 
     node.create_timer(0.01, slow)
-    spinner = NodeSpinner([node], rclpy_context, "per_node")
+    spinner = NodeSpinner([node], rclpy_context, executor)
     spinner.start()
     assert entered.wait(5.0)
     assert not spinner.shutdown(timeout_sec=0.05)  # still inside slow(): not torn down
