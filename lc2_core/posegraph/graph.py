@@ -115,20 +115,6 @@ def chi2_threshold(probability: float, dof: int) -> float:
     return float(chi2.ppf(probability, dof))
 
 
-def _point_loop_error(this: gtsam.CustomFactor, values: gtsam.Values,
-                      jacobians: list[np.ndarray] | None) -> np.ndarray:
-    """World-frame residual ``t_x - g`` of a position-only loop (Pose3 x, Point3 g)."""
-    keys = this.keys()
-    pose = values.atPose3(keys[0])
-    err = pose.translation() - values.atPoint3(keys[1])
-    if jacobians is not None:
-        jx = np.zeros((3, 6))
-        jx[:, 3:] = pose.rotation().matrix()
-        jacobians[0] = jx
-        jacobians[1] = -np.eye(3)
-    return err
-
-
 @dataclass(frozen=True)
 class LoopEdge:
     """One loop constraint of a :class:`LoopGraph`.
@@ -199,21 +185,21 @@ def loop_factor(edge: LoopEdge, kernel: str = "none", width: float = 1.0
     Raises:
         PoseGraphError: unknown kernel name.
     """
-    model = _robust(edge.noise(), kernel, width)
     if edge.kind == "point":
-        return gtsam.CustomFactor(model, [edge.key_a, edge.key_b], _point_loop_error)
-    return gtsam.BetweenFactorPose3(edge.key_a, edge.key_b, gtsam.Pose3(edge.measurement),
-                                    model)
-
-
-def _gnc_factor(edge: LoopEdge) -> gtsam.NonlinearFactor:
-    """A clonable equivalent of the loop for GTSAM's GNC (geotag folded into a prior)."""
-    if edge.kind == "point":
-        assert edge.target_xyz is not None
-        sigmas = np.sqrt(np.diag(edge.covariance) + edge.target_sigma ** 2)
+        # The geotag is folded into a translation prior on the keyframe (covariance plus the
+        # geotag prior's): a native factor, 5-19x faster to solve than a Python
+        # CustomFactor between keyframe and geotag variable (same poses to < 1e-4 m with
+        # the default sigmas, README), and one that GNC can clone.
+        if edge.target_xyz is None:
+            raise PoseGraphError("a position-only loop needs its geotag position")
+        cov = edge.covariance + edge.target_sigma ** 2 * np.eye(3)
+        base = (gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diag(cov)))
+                if np.count_nonzero(cov - np.diag(np.diag(cov))) == 0
+                else gtsam.noiseModel.Gaussian.Covariance(cov))
         return gtsam.PoseTranslationPrior3D(edge.key_a, edge.target_xyz,
-                                            gtsam.noiseModel.Diagonal.Sigmas(sigmas))
-    return loop_factor(edge)
+                                            _robust(base, kernel, width))
+    return gtsam.BetweenFactorPose3(edge.key_a, edge.key_b, gtsam.Pose3(edge.measurement),
+                                    _robust(edge.noise(), kernel, width))
 
 
 @dataclass
@@ -663,7 +649,7 @@ def _gnc(lg: LoopGraph, cfg: PoseGraphConfig) -> tuple[gtsam.Values, list[LoopDe
     graph = gtsam.NonlinearFactorGraph(lg.odometry)
     n_fixed = graph.size()
     for e in lg.loops:
-        graph.add(_gnc_factor(e))
+        graph.add(loop_factor(e))
     initial = gtsam.Values()
     for k in graph.keyVector():
         initial.insert(k, lg.initial.atPose3(k))
