@@ -103,3 +103,26 @@ def test_gates_and_bad_input():
         solve(build_geotag_graph(np.eye(4)[None], [], cfg), cfg, "magic")
     with pytest.raises(PoseGraphError):
         build_geotag_graph(np.full((3, 4, 4), np.nan), [], cfg)
+
+
+def test_point_loop_factor_is_the_world_frame_offset_with_the_geotag_variance() -> None:
+    """A position-only loop whitens ``t_i - g`` (world frame, rotation-free) by
+    ``sqrt(loop_sigma^2 + geotag_sigma^2)`` horizontally and the free height sigma."""
+    import gtsam
+
+    from lc2_core.posegraph.graph import FREE_Z_SCALE, keyframe_key, loop_factor
+
+    cfg = PoseGraphConfig(loop_sigma=3.0, geotag_sigma=4.0)
+    lg = build_geotag_graph(np.eye(4)[None], [GeotagLoop(0, 7, np.array([10.0, 20.0, 1.0]))],
+                            cfg, initial_map_odom=np.eye(4))
+    factor = loop_factor(lg.loops[0])
+    values = gtsam.Values()
+    pose = gtsam.Pose3(gtsam.Rot3.Yaw(1.2), np.array([13.0, 16.0, 1.0]))  # 3 m east, 4 m south
+    values.insert(keyframe_key(0), pose)
+    sz = np.hypot(FREE_Z_SCALE * 3.0, 4.0)
+    expected = np.array([3.0, -4.0, 0.0]) / np.array([5.0, 5.0, sz])  # hypot(3, 4) = 5
+    np.testing.assert_allclose(factor.whitenedError(values), expected, atol=1e-9)
+    assert list(factor.keys()) == [keyframe_key(0)]
+    # the rotation does not change the residual
+    values.update(keyframe_key(0), gtsam.Pose3(gtsam.Rot3.Yaw(-2.0), pose.translation()))
+    np.testing.assert_allclose(factor.whitenedError(values), expected, atol=1e-9)
