@@ -219,8 +219,10 @@ def test_node_spinner_stops_and_restarts_many_times(rclpy_context: Any) -> None:
             node.create_timer(0.001, tick)
         spinner = NodeSpinner(nodes, rclpy_context, "per_node")
         spinner.start()
-        time.sleep(0.02)
+        end = time.monotonic() + 5.0
+        while ticks[0] < 3 and time.monotonic() < end:  # stop while the timers are firing
+            time.sleep(0.001)
+        assert ticks[0] >= 3
         assert spinner.shutdown(timeout_sec=5.0)
         for node in nodes:
             node.destroy_node()
-        assert ticks[0] > 0
