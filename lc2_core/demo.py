@@ -247,7 +247,7 @@ def _env() -> dict[str, str]:
 
 def run_live(cfg: Config, bag: Path, database: Path, out: Path, *, rate: float,
              start_timeout_s: float = 120.0, drain_timeout_s: float = 120.0,
-             topics: Sequence[str] = LIVE_TOPICS) -> LiveResult:
+             topics: Sequence[str] = LIVE_TOPICS, expect_all: bool = False) -> LiveResult:
     """``lc2 launch`` + ``lc2 record`` + ``lc2 replay`` of ``bag`` (``/points`` and ``/odom``).
 
     Args:
@@ -256,6 +256,9 @@ def run_live(cfg: Config, bag: Path, database: Path, out: Path, *, rate: float,
         out: folder for the params file, the recording, the graph and the logs (created;
             must not hold an earlier recording).
         rate: replay speed.
+        expect_all: the drain also waits until the nodes received every replayed cloud and
+            odometry message (a message still in flight is waited for; one lost makes the
+            drain time out). Off, a lost message shows in the report's counts instead.
 
     Raises:
         OfflineError: a process failed, or the suite did not come up / drain in time (the
@@ -298,9 +301,13 @@ def run_live(cfg: Config, bag: Path, database: Path, out: Path, *, rate: float,
         if replay.wait(bag_s / rate + 120) != 0:
             raise OfflineError(f"lc2 replay failed: {replay.tail()}")
         seconds = time.perf_counter() - t0
+        # with expect_all, drained also means every replayed message reached its node
+        expect = [f"lc2/range_image_node:in.points.total={n_points}",
+                  f"lc2/range_image_node:in.odom.total={n_odom}",
+                  f"lc2/pose_graph_node:in.odom.total={n_odom}"] if expect_all else []
         drain = procs["drain"] = _Proc("watch_drained", [
             sys.executable, "-m", "lc2_ros.watch", "drained", "--timeout",
-            str(drain_timeout_s), "--json", str(diag_json)], logs, env)
+            str(drain_timeout_s), "--json", str(diag_json), "--expect", *expect], logs, env)
         if drain.wait(drain_timeout_s + 30) != 0:
             raise OfflineError(f"the nodes did not finish the replayed messages within "
                                f"{drain_timeout_s:g} s (see {logs})")

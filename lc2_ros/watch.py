@@ -54,11 +54,17 @@ def _total(values: dict[str, str], key: str) -> int:
         return 0
 
 
-def drained(latest: dict[str, dict[str, str]]) -> bool:
+def drained(latest: dict[str, dict[str, str]], expect: dict[str, int] | None = None) -> bool:
     """Whether every node reported and each stage received what the previous one published
-    (range images -> encoder -> retrieval -> pose graph)."""
+    (range images -> encoder -> retrieval -> pose graph), and each ``"node:counter"`` of
+    ``expect`` reached its value (e.g. ``lc2/pose_graph_node:in.odom.total``: what a replay
+    sent)."""
     if any(n not in latest for n in NODE_NAMES):
         return False
+    for key, want in (expect or {}).items():
+        node, _, counter = key.rpartition(":")
+        if _total(latest.get(node, {}), counter) < want:
+            return False
     ri, enc, ret, pg = (latest[n] for n in NODE_NAMES)
     return (_total(enc, "in.lc2/range_image.total") >= _total(ri, "out.lc2/range_image.total")
             and _total(ret, "in.lc2/descriptor.total") >= _total(enc, "out.lc2/descriptor.total")
@@ -83,9 +89,11 @@ def wait_ready(node: Any, executor: Any, watcher: DiagnosticsWatcher,
 
 
 def wait_drained(node: Any, executor: Any, watcher: DiagnosticsWatcher,
-                 timeout_s: float = 60.0, stable: int = 2) -> bool:
-    """Spin until the suite is idle: :func:`drained` holds and no counter moved while every
-    node reported ``stable`` more times (run it after the input stopped)."""
+                 timeout_s: float = 60.0, stable: int = 2,
+                 expect: dict[str, int] | None = None) -> bool:
+    """Spin until the suite is idle: :func:`drained` holds (with ``expect``) and no counter
+    moved while every node reported ``stable`` more times (run it after the input
+    stopped)."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         counters = _counters(watcher.latest)
@@ -93,7 +101,7 @@ def wait_drained(node: Any, executor: Any, watcher: DiagnosticsWatcher,
         if not _spin_until(node, executor, lambda t=target: all(
                 watcher.reports[n] >= t[n] for n in NODE_NAMES), end - time.monotonic()):
             return False
-        if _counters(watcher.latest) == counters and drained(watcher.latest):
+        if _counters(watcher.latest) == counters and drained(watcher.latest, expect):
             return True
     return False
 
@@ -115,7 +123,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="ready: these topics must have a subscriber")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds (default 60)")
     p.add_argument("--json", default=None, help="write the last status values here")
+    p.add_argument("--expect", nargs="*", default=[], metavar="NODE:COUNTER=N",
+                   help="drained: also wait until these counters reach N (e.g. "
+                        "lc2/pose_graph_node:in.odom.total=154)")
     args = p.parse_args(argv)
+    expect = {}
+    for item in args.expect:
+        key, sep, value = item.rpartition("=")
+        if not sep or ":" not in key or not value.isdigit():
+            p.error(f"--expect {item!r} must look like NODE:COUNTER=N")
+        expect[key] = int(value)
     context = Context()
     rclpy.init(context=context)
     node = rclpy.create_node("lc2_watch", context=context)
@@ -126,7 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.what == "ready":
             ok = wait_ready(node, executor, watcher, args.subscribed, args.timeout)
         else:
-            ok = wait_drained(node, executor, watcher, args.timeout)
+            ok = wait_drained(node, executor, watcher, args.timeout, expect=expect)
         if args.json:
             from lc2_core.io import atomic_write_json
 

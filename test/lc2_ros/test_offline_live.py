@@ -46,7 +46,7 @@ def test_offline_equals_live(self_database, own_ros_domain: int, tmp_path: Path)
     off = run_offline(BagInput(bag), cfg, tmp_path / "offline", progress=False)
     try:
         live_out = run_live(cfg, bag, db, tmp_path / "live", rate=4.0, start_timeout_s=90.0,
-                            drain_timeout_s=60.0)
+                            drain_timeout_s=60.0, expect_all=True)
     except Lc2Error as exc:  # show what the processes said
         logs = sorted((tmp_path / "live").rglob("*.log"))
         pytest.fail(f"{exc}\n" + "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}"
