@@ -297,7 +297,10 @@ def run_live(cfg: Config, bag: Path, database: Path, out: Path, *, rate: float,
         t0 = time.perf_counter()
         replay = procs["replay"] = _Proc("replay", _cli(
             "replay", str(bag), "--topics", "/points", "/odom", "--rate", f"{rate:g}",
-            "--wait-subscribers", "30", "--config", str(params), "--no-progress"), logs, env)
+            "--wait-subscribers", "30",
+            # range-image node; range-image node, pose-graph node and the recorder
+            "--min-subscribers", "/points=1", f"/odom={2 + int('/odom' in topics)}",
+            "--config", str(params), "--no-progress"), logs, env)
         if replay.wait(bag_s / rate + 120) != 0:
             raise OfflineError(f"lc2 replay failed: {replay.tail()}")
         seconds = time.perf_counter() - t0

@@ -29,6 +29,8 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
     p.add_argument("--best-effort", action="store_true", help="best-effort publishers")
     p.add_argument("--wait-subscribers", type=float, metavar="S",
                    help="wait up to S seconds for a subscriber on every topic")
+    p.add_argument("--min-subscribers", nargs="*", default=[], metavar="TOPIC=N",
+                   help="with --wait-subscribers: wait for N subscribers on TOPIC")
     p.add_argument("--info", action="store_true", help="print the bag's topics and exit")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--config", help="YAML config (bags section)")
@@ -61,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     from lc2_core.config import load_config
+    from lc2_core.errors import ConfigError
     from lc2_ros.middleware import use_shipped_profile
     from lc2_ros.replay import ReplayOptions, parse_remaps, replay_bag
 
@@ -73,6 +76,13 @@ def run(args: argparse.Namespace) -> int:
                  "clock": args.clock is not None, "progress": not args.no_progress}
     if args.clock:
         overrides["clock_hz"] = args.clock
+    minimum = {}
+    for item in args.min_subscribers:
+        topic, sep, count = item.rpartition("=")
+        if not sep or not topic or not count.isdigit():
+            raise ConfigError(f"--min-subscribers {item!r} must look like TOPIC=N")
+        minimum[topic] = int(count)
+    overrides["min_subscribers"] = minimum
     for key, value in (("rate", args.rate), ("qos_depth", args.qos_depth),
                        ("wait_subscribers_s", args.wait_subscribers)):
         if value is not None:

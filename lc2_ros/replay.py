@@ -64,7 +64,10 @@ class ReplayOptions:
         reliable: reliable publishers (a best-effort subscriber still matches).
         ack_timeout_s: longest wait for acknowledgements after every ``qos_depth`` messages.
         wait_subscribers_s: before the first message, wait up to this long until every
-            publisher has a subscriber.
+            publisher has a subscriber (``min_subscribers[topic]`` of them where given:
+            with several subscribers, the first match alone let the others miss the first
+            messages).
+        min_subscribers: output topic -> subscribers to wait for.
         progress: show a tqdm bar of bag time.
     """
 
@@ -79,6 +82,7 @@ class ReplayOptions:
     reliable: bool = True
     ack_timeout_s: float = 1.0
     wait_subscribers_s: float = 0.0
+    min_subscribers: dict[str, int] = field(default_factory=dict)
     progress: bool = False
 
     @classmethod
@@ -150,19 +154,22 @@ def qos_profile(depth: int, reliable: bool, transient_local: bool = False) -> Qo
 
 
 def _wait_for_subscribers(publishers: Iterable[Any], timeout_s: float,
-                          should_stop: Callable[[], bool] | None) -> None:
-    """Block until every publisher has a subscriber, or ``timeout_s`` passes (then warn)."""
+                          should_stop: Callable[[], bool] | None,
+                          minimum: dict[str, int] | None = None) -> None:
+    """Block until every publisher has its subscribers (``minimum[topic]``, default 1), or
+    ``timeout_s`` passes (then warn)."""
     pubs = list(publishers)
+    want = {p.topic_name: max(1, (minimum or {}).get(p.topic_name, 1)) for p in pubs}
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if all(p.get_subscription_count() > 0 for p in pubs):
+        if all(p.get_subscription_count() >= want[p.topic_name] for p in pubs):
             return
         if should_stop is not None and should_stop():
             return
         time.sleep(0.01)
-    lonely = [p.topic_name for p in pubs if p.get_subscription_count() == 0]
+    lonely = [p.topic_name for p in pubs if p.get_subscription_count() < want[p.topic_name]]
     if lonely:
-        log.warning("no subscriber after %.1f s on %s; replaying anyway", timeout_s,
+        log.warning("too few subscribers after %.1f s on %s; replaying anyway", timeout_s,
                     ", ".join(lonely))
 
 
@@ -214,7 +221,7 @@ def replay_bag(node: Node, path: str | Path, options: ReplayOptions | None = Non
         try:
             if opts.wait_subscribers_s > 0 and publishers:
                 _wait_for_subscribers(publishers.values(), opts.wait_subscribers_s,
-                                      should_stop)
+                                      should_stop, opts.min_subscribers)
             _run(bag, publishers, clock_pub, opts, result, should_stop)
         finally:
             for pub in publishers.values():
