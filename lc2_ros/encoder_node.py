@@ -4,8 +4,9 @@ Subscribes ``lc2/range_image`` (sensor_msgs/Image ``32FC1``, range in metres, th
 the configured sensor / projection) and, with ``nodes.camera_queries``, ``camera/disparity``
 (Image ``32FC1``, unscaled disparity, any size). Publishes ``lc2/descriptor``: Image
 ``32FC1`` of C x D, header copied from the source image: one row per FoV crop of a range
-image (C = ``retrieval.query_crops``, crop k at the camera yaw + k * 360 / C degrees), one
-row (1 x D, DESIGN.md's contract) for a camera disparity or with ``query_crops`` 1. The
+image (``retrieval.query_crops`` crops 360 / n degrees apart from the camera yaw, each also
+at +- ``retrieval.query_jitter_deg`` when set: :func:`lc2_core.model.crop_offsets_deg`), one
+row (1 x D, DESIGN.md's contract) for a camera disparity or with one crop. The
 model loads at start (``model.weights`` or the shipped light model) with the inference
 path ``model.inference`` (``auto`` keeps the fastest path within ``model.tolerance`` of
 eager fp32) on ``model.device`` (``auto`` = CUDA when present); a model that cannot be

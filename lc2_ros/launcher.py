@@ -181,8 +181,9 @@ class NodeSpinner:
         the stop of a live run was seen in CI).
 
         Returns:
-            True when every thread ended within ``timeout_sec``; False when a callback is
-            still running (its executor and nodes must then be left alone).
+            True when every spin thread and every callback in flight (also in a
+            multi-threaded executor's pool) ended within ``timeout_sec``; False when a
+            callback is still running (its executor and nodes must then be left alone).
         """
         self._stop.set()
         for ex in self.executors:

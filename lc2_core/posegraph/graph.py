@@ -115,6 +115,13 @@ def chi2_threshold(probability: float, dof: int) -> float:
     return float(chi2.ppf(probability, dof))
 
 
+def _gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
+    """A diagonal noise model when ``cov`` is diagonal, a full Gaussian otherwise."""
+    if np.count_nonzero(cov - np.diag(np.diag(cov))) == 0:
+        return gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diag(cov)))
+    return gtsam.noiseModel.Gaussian.Covariance(cov)
+
+
 @dataclass(frozen=True)
 class LoopEdge:
     """One loop constraint of a :class:`LoopGraph`.
@@ -147,10 +154,7 @@ class LoopEdge:
 
     def noise(self) -> gtsam.noiseModel.Base:
         """The Gaussian noise model of the measurement."""
-        cov = self.covariance
-        if np.count_nonzero(cov - np.diag(np.diag(cov))) == 0:
-            return gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diag(cov)))
-        return gtsam.noiseModel.Gaussian.Covariance(cov)
+        return _gaussian(self.covariance)
 
     @property
     def nominal_information(self) -> np.ndarray:
@@ -187,15 +191,12 @@ def loop_factor(edge: LoopEdge, kernel: str = "none", width: float = 1.0
     """
     if edge.kind == "point":
         # The geotag is folded into a translation prior on the keyframe (covariance plus the
-        # geotag prior's): a native factor, 5-19x faster to solve than a Python
-        # CustomFactor between keyframe and geotag variable (same poses to < 1e-4 m with
-        # the default sigmas, README), and one that GNC can clone.
+        # geotag prior's): a native factor, 5x (1k keyframes) to 59x (10k) faster to solve
+        # than a Python CustomFactor between keyframe and geotag variable (same poses to
+        # < 1e-4 m with the default sigmas, README), and one that GNC can clone.
         if edge.target_xyz is None:
             raise PoseGraphError("a position-only loop needs its geotag position")
-        cov = edge.covariance + edge.target_sigma ** 2 * np.eye(3)
-        base = (gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diag(cov)))
-                if np.count_nonzero(cov - np.diag(np.diag(cov))) == 0
-                else gtsam.noiseModel.Gaussian.Covariance(cov))
+        base = _gaussian(edge.covariance + edge.target_sigma ** 2 * np.eye(3))
         return gtsam.PoseTranslationPrior3D(edge.key_a, edge.target_xyz,
                                             _robust(base, kernel, width))
     return gtsam.BetweenFactorPose3(edge.key_a, edge.key_b, gtsam.Pose3(edge.measurement),
