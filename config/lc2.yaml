@@ -216,3 +216,21 @@
       launch: per_node  # How lc2 launch runs the nodes: an in-process executor (per_node, single, multi: lc2 launch --executor) or processes (lc2 launch --processes). [one of per_node|single|multi|processes]
       loop_true_m: 10.0  # Reports: a loop is true when the keyframe's ground-truth position lies within this distance of the matched geotag. [> 0.0]
       recall: true  # Also run lc2 eval recall (database vs query session) for the recall@N plot.
+    registration:  # Scan-to-image registration of loops (the query's offset across the image's view).
+      enabled: false  # Register each loop's scan to its database image and move the loop target by the across-view offset (lc2 eval loops --register turns it on; needs the database images' disparity).
+      camera_height_m: 1.7  # Height of the database camera above the road (scales its monocular depth from the road's known depth). [> 0.0]
+      min_height_m: 0.6  # Structure points: lowest height above the road. [>= 0.0]
+      max_height_m: 4.0  # Structure points: highest height above the road. [> 0.0]
+      max_depth_m: 40.0  # Image points farther than this are not used (monocular depth error grows with depth). [> 0.0]
+      max_scan_range_m: 50.0  # Scan points farther than this are not used. [> 0.0]
+      resolution_m: 0.25  # Cell size of the bird's-eye search grid. [> 0.0]
+      along_search_m: 8.0  # Search +- this far along the image's view. [>= 0.0]
+      across_search_m: 4.0  # Search +- this far across the image's view (lanes). [>= 0.0]
+      yaw_search_deg: 10.0  # Search +- this yaw around each prior. [>= 0.0, <= 90.0]
+      yaw_step_deg: 1.0  # Yaw step of the search. [> 0.0]
+      truncation_m: 1.0  # A point's cost is its distance to the nearest scan structure, truncated here. [> 0.0]
+      max_points: 1500  # Image structure points used (a seeded subsample). [>= 10]
+      min_image_points: 200  # Fewer image structure points: not registered. [>= 1]
+      min_scan_points: 300  # Fewer scan structure points: not registered. [>= 1]
+      max_calibration_residual: 0.2  # Road fit of the monocular depth: largest median absolute log-depth residual. [> 0.0]
+      max_score_m: 0.55  # Largest mean truncated distance of an accepted fit. [> 0.0]

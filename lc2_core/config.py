@@ -38,6 +38,7 @@ __all__ = [
     "NodesConfig",
     "PoseGraphConfig",
     "ProjectionConfig",
+    "RegistrationConfig",
     "RetrievalConfig",
     "SensorConfig",
     "SimConfig",
@@ -487,6 +488,40 @@ class DemoConfig:
 
 
 @dataclass(frozen=True)
+class RegistrationConfig:
+    """Scan-to-image registration of loops (the query's offset across the image's view).
+
+    ``lc2_core.registration``: from the query scan and the database image's monocular depth.
+    """
+
+    enabled: bool = _p(False, "Register each loop's scan to its database image and move the "
+                       "loop target by the across-view offset (lc2 eval loops --register "
+                       "turns it on; needs the database images' disparity).")
+    camera_height_m: float = _p(1.7, "Height of the database camera above the road (scales "
+                                "its monocular depth from the road's known depth).", gt=0.0)
+    min_height_m: float = _p(0.6, "Structure points: lowest height above the road.", ge=0.0)
+    max_height_m: float = _p(4.0, "Structure points: highest height above the road.", gt=0.0)
+    max_depth_m: float = _p(40.0, "Image points farther than this are not used (monocular "
+                            "depth error grows with depth).", gt=0.0)
+    max_scan_range_m: float = _p(50.0, "Scan points farther than this are not used.", gt=0.0)
+    resolution_m: float = _p(0.25, "Cell size of the bird's-eye search grid.", gt=0.0)
+    along_search_m: float = _p(8.0, "Search +- this far along the image's view.", ge=0.0)
+    across_search_m: float = _p(4.0, "Search +- this far across the image's view (lanes).",
+                                ge=0.0)
+    yaw_search_deg: float = _p(10.0, "Search +- this yaw around each prior.", ge=0.0, le=90.0)
+    yaw_step_deg: float = _p(1.0, "Yaw step of the search.", gt=0.0)
+    truncation_m: float = _p(1.0, "A point's cost is its distance to the nearest scan "
+                             "structure, truncated here.", gt=0.0)
+    max_points: int = _p(1500, "Image structure points used (a seeded subsample).", ge=10)
+    min_image_points: int = _p(200, "Fewer image structure points: not registered.", ge=1)
+    min_scan_points: int = _p(300, "Fewer scan structure points: not registered.", ge=1)
+    max_calibration_residual: float = _p(0.2, "Road fit of the monocular depth: largest "
+                                         "median absolute log-depth residual.", gt=0.0)
+    max_score_m: float = _p(0.55, "Largest mean truncated distance of an accepted fit.",
+                            gt=0.0)
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration tree."""
 
@@ -506,6 +541,7 @@ class Config:
     sim: SimConfig = field(default_factory=SimConfig)
     sim_mono: SimMonoConfig = field(default_factory=SimMonoConfig)
     demo: DemoConfig = field(default_factory=DemoConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
 
 
 def default_config_path() -> Path:

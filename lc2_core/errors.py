@@ -15,6 +15,7 @@ __all__ = [
     "MessageError",
     "OfflineError",
     "ProjectionError",
+    "RegistrationError",
     "SimError",
     "StampError",
     "TrajectoryError",
@@ -72,3 +73,7 @@ class SimError(Lc2Error, ValueError):
 class OfflineError(Lc2Error, ValueError):
     """The offline pipeline or the demo cannot run: unusable input, output folder, or a step
     that failed (the message names the file, topic or command)."""
+
+
+class RegistrationError(Lc2Error, ValueError):
+    """Scan-to-image registration got unusable input (array shapes, intrinsics)."""

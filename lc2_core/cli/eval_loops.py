@@ -38,6 +38,9 @@ def add_loops_parser(sub: argparse._SubParsersAction, name: str) -> None:
                    help="re-drift: yaw random walk, deg per sqrt(m)")
     p.add_argument("--odom-yaw-bias-deg-per-m", type=float, default=None,
                    help="re-drift: yaw-rate bias sigma, deg per m")
+    p.add_argument("--register", action="store_true",
+                   help="register each loop's scan to its database image and move the target "
+                   "by the across-view offset (= registration.enabled: true)")
     p.add_argument("--json", type=Path, required=True, help="write the metrics here")
     p.add_argument("--out", type=Path, default=None,
                    help="directory for TUM files, loops.csv and loops.png (default: next to "
@@ -80,6 +83,21 @@ def run_loops(args: argparse.Namespace) -> int:
                                  top_k=cfg.pose_graph.loop_top_k, crops=cfg.retrieval.query_crops,
                                  jitter_deg=cfg.retrieval.query_jitter_deg)
         source = f"encoder {model.name}"
+    regs = None
+    if args.register or cfg.registration.enabled:
+        import math
+        import time
+
+        from lc2_core.model.encoder import crop_offsets_deg
+        from lc2_core.posegraph.evaluate import register_candidates
+
+        t0 = time.perf_counter()
+        priors = [math.radians(a) for a in crop_offsets_deg(cfg.retrieval.query_crops)]
+        cands, regs = register_candidates(ds, args.session, args.db_session, cands,
+                                          cfg.registration, priors,
+                                          stamp_tolerance_s=cfg.keyframe.stamp_tolerance_s)
+        reg_seconds = time.perf_counter() - t0
+        source += "; registered"
     odom = s.odom
     drift = {k: v for k, v in (("odom_heading_error_deg", args.odom_heading_error_deg),
                                ("odom_yaw_drift_deg", args.odom_yaw_drift_deg),
@@ -99,6 +117,11 @@ def run_loops(args: argparse.Namespace) -> int:
     out = args.out or args.json.parent / f"loops_{args.session}"
     write_report(ev, out, f"{args.session} vs {args.db_session}: {source}")
     write_candidates(out / "candidates.csv", cands)
+    if regs is not None:
+        from lc2_core.posegraph.evaluate import registration_summary, write_registrations
+
+        doc["registration"] = registration_summary(regs, reg_seconds)
+        write_registrations(out / "registration.csv", cands, regs)
     atomic_write_json(args.json, doc)
     raw = doc["raw"]
     print(f"{args.session} vs {args.db_session} ({source}): {raw['n']} loops, raw precision "
@@ -110,5 +133,10 @@ def run_loops(args: argparse.Namespace) -> int:
         rec = "-" if m["recall"] is None else f"{m['recall']:.3f}"
         print(f"{name:<14}{m['n_accepted']:>9}{prec:>10}{rec:>8}{m['ate_rmse']:>8.2f}"
               f"{m['seconds']:>7.1f}")
+    if regs is not None:
+        r = doc["registration"]
+        print(f"registration: {r['n_used']} of {r['n']} loops moved across the view "
+              f"(median {r['median_abs_across_m'] or 0:.2f} m), {r['reasons']}, "
+              f"{1000 * (r['seconds_per_loop'] or 0):.0f} ms per loop")
     print(f"written: {args.json}, {out}/")
     return 0

@@ -8,6 +8,10 @@ SE(3) alignment) of the odometry and of each corrected trajectory.
 A candidate is *true* when the ground-truth horizontal distance between the query keyframe
 and the database camera is within ``true_radius_m``.
 
+With ``registration.enabled`` (:func:`register_candidates`) each candidate's query scan is
+registered to its database image's disparity (:mod:`lc2_core.registration`) and the loop
+target moves by the measured across-view offset.
+
 Candidates come from a file, from the encoder and database (:func:`model_candidates`:
 every image of the query session is a query; its scan's range crops are matched against
 the database session's disparity images, 3D-2D, best crop, top-k), or from ground truth
@@ -17,6 +21,7 @@ with injected false loops (:func:`gt_candidates`, see
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import Counter
@@ -26,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from lc2_core.config import PoseGraphConfig
+from lc2_core.config import PoseGraphConfig, RegistrationConfig
 from lc2_core.evaluation.trajectory_metrics import align_se3, ate_rmse
 from lc2_core.posegraph.candidates import LoopCandidate, candidates_from_ground_truth
 from lc2_core.posegraph.errors import PoseGraphError
@@ -38,10 +43,12 @@ from lc2_core.posegraph.graph import (
     gate_candidates,
     solve,
 )
+from lc2_core.registration import Registration, register_loop, registered_target
 from lc2_core.trajectory import Trajectory, write_tum
 
 __all__ = ["LoopEvaluation", "evaluate_loops", "gt_candidates", "model_candidates",
-           "plot_loops", "write_report"]
+           "plot_loops", "register_candidates", "registration_summary", "write_registrations",
+           "write_report"]
 
 log = logging.getLogger(__name__)
 
@@ -187,6 +194,84 @@ def model_candidates(ds: Any, model: Any, session: str, db_session: str, *, top_
                                      *map(float, tags.xyz[img]), yaw=float(tags.yaw[img]),
                                      distance=float(dist[row, j]), rank=rank))
     return out
+
+
+def register_candidates(ds: Any, session: str, db_session: str,
+                        candidates: list[LoopCandidate], cfg: RegistrationConfig,
+                        yaw_priors_rad: list[float], *, stamp_tolerance_s: float = 0.05,
+                        progress: bool = True
+                        ) -> tuple[list[LoopCandidate], list[Registration]]:
+    """Register each candidate's query scan to its database image; move its target.
+
+    The query scan is the session's scan of the candidate's keyframe (index, else nearest
+    stamp), the image the database session's disparity ``db_index`` with the dataset's
+    camera intrinsics and mounting rotation. Candidates whose registration fails a check
+    (or whose geotag has no heading) keep their geotag.
+
+    Args:
+        ds: the dataset.
+        session, db_session: query and database session names.
+        candidates: the loop candidates.
+        cfg: the ``registration`` section.
+        yaw_priors_rad: where the image may look in the query scan's frame (the query crops'
+            yaws: 0 and pi for the default ahead + behind).
+
+    Returns:
+        ``(candidates with the registered targets, one registration per candidate)``.
+
+    Raises:
+        UnknownKeyframeError: a candidate for no scan of the session.
+        RegistrationError: the dataset's camera does not fit its disparity images.
+    """
+    from tqdm import tqdm
+
+    s, db = ds.session(session), ds.session(db_session)
+    loops = candidates_to_loops(candidates, np.asarray(s.scan_stamps), stamp_tolerance_s)
+    K, rot = ds.camera.K, ds.camera.T_lidar_camera[:3, :3]
+    out: list[LoopCandidate] = []
+    regs: list[Registration] = []
+    for c, lp in tqdm(list(zip(candidates, loops, strict=True)), desc="register loops",
+                      unit="loop", disable=not progress):
+        pts, _ = s.scan_points(lp.keyframe)
+        reg = register_loop(np.asarray(db.disparity[c.db_index], dtype=np.float32), K,
+                            np.asarray(pts), yaw_priors_rad, cfg, rot)
+        x, y, z = registered_target(c.xyz, c.yaw, reg)
+        out.append(dataclasses.replace(c, x=float(x), y=float(y), z=float(z)))
+        regs.append(reg)
+    return out, regs
+
+
+def registration_summary(regs: list[Registration], seconds: float) -> dict[str, Any]:
+    """The ``registration`` entry of the ``--json`` document."""
+    used = [r for r in regs if r.ok]
+    across = np.abs([r.across_m for r in used]) if used else np.zeros(0)
+    return {"n": len(regs), "n_used": len(used),
+            "reasons": dict(Counter(r.reason for r in regs)),
+            "median_abs_across_m": float(np.median(across)) if used else None,
+            "seconds_per_loop": seconds / len(regs) if regs else None}
+
+
+def write_registrations(path: str | Path, candidates: list[LoopCandidate],
+                        regs: list[Registration]) -> None:
+    """``registration.csv``: per candidate the registration's pose, score and verdict."""
+    import csv
+    import io
+
+    from lc2_core.io import atomic_write_text
+
+    buf = io.StringIO()
+    wr = csv.writer(buf, lineterminator="\n")
+    wr.writerow(["query_stamp", "query_index", "db_index", "used", "reason", "along_m",
+                 "across_m", "yaw_rad", "score_m", "image_points", "scan_points"])
+
+    def f(v: float) -> str:
+        return "" if math.isnan(v) else f"{v:.4f}"
+
+    for c, r in zip(candidates, regs, strict=True):
+        wr.writerow([f"{c.query_stamp:.9f}", c.query_index, c.db_index, int(r.ok), r.reason,
+                     f(r.along_m), f(r.across_m), f(r.yaw_rad), f(r.score_m),
+                     r.n_image_points, r.n_scan_points])
+    atomic_write_text(Path(path), buf.getvalue())
 
 
 def plot_loops(ev: LoopEvaluation, path: str | Path, title: str = "") -> None:

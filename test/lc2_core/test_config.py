@@ -88,3 +88,11 @@ def test_bad_file_errors_name_the_file(tmp_path: Path) -> None:
     broken.write_text("a: [1, 2\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(broken)
+
+
+def test_registered_overlay_loads() -> None:
+    from lc2_core.config import default_config_path, load_config
+
+    cfg = load_config(default_config_path().parent / "registered.yaml")
+    assert cfg.registration.enabled and cfg.pose_graph.loop_sigma == 3.0
+    assert cfg.pose_graph.odom_sigma == 0.1  # the rest stays the defaults
