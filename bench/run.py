@@ -28,6 +28,7 @@ BENCHMARKS: dict[str, str] = {
     "posegraph": "bench.bench_posegraph:run",
     "sim": "bench.bench_sim:run",
     "nodes": "bench.bench_nodes:run",
+    "registration": "bench.bench_registration:run",
     "model": "bench.bench_model:run",
     "bags": "bench.bench_bags:run",
     "db": "bench.bench_db:run",

@@ -229,12 +229,22 @@ def register_structure(image_pts: np.ndarray, scan_pts: np.ndarray,
 
     Returns:
         ``(along_m, across_m, yaw_rad, score_m)`` of the best pose.
+
+    Raises:
+        RegistrationError: no image points, or arrays that are not N x 2.
     """
+    pts = np.asarray(image_pts, np.float64)
+    scan = np.asarray(scan_pts, np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2 or scan.ndim != 2 or scan.shape[1] != 2:
+        raise RegistrationError(f"structure points must be N x 2, got {pts.shape} and "
+                                f"{scan.shape}")
+    if len(pts) == 0:
+        raise RegistrationError("no image structure points to register")
     res = cfg.resolution_m
     ext = cfg.max_scan_range_m
     n = math.ceil(2 * ext / res)
     occ = np.ones((n, n), np.uint8)
-    ij = np.floor((np.asarray(scan_pts, np.float64) + ext) / res).astype(np.int64)
+    ij = np.floor((scan + ext) / res).astype(np.int64)
     inside = np.all((ij >= 0) & (ij < n), axis=1)
     occ[ij[inside, 1], ij[inside, 0]] = 0
     dist = cv2.distanceTransform(occ, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * res
@@ -244,7 +254,6 @@ def register_structure(image_pts: np.ndarray, scan_pts: np.ndarray,
     pad = ns + math.ceil(2 * ext / res)
     smap = cv2.copyMakeBorder(np.minimum(dist, trunc).astype(np.float32), pad, pad, pad, pad,
                               cv2.BORDER_CONSTANT, value=float(trunc))
-    pts = np.asarray(image_pts, np.float64)
     if len(pts) > cfg.max_points:
         pts = pts[np.random.default_rng(0).choice(len(pts), cfg.max_points, replace=False)]
     k = np.arange(-ns, ns + 1) * res

@@ -170,6 +170,10 @@ def test_search_respects_the_across_bound():
     line = np.stack([np.linspace(2, 30, 200), np.full(200, 5.0)], axis=1)
     along, across, _, _ = register_structure(line, line + np.array([0.0, -3.0]), [0.0], cfg)
     assert abs(across) <= 1.0 + 1e-9 and abs(along) <= 1.0 + 1e-9
+    with pytest.raises(RegistrationError, match="no image structure"):
+        register_structure(np.zeros((0, 2)), line, [0.0], cfg)
+    with pytest.raises(RegistrationError, match="N x 2"):
+        register_structure(line, np.zeros((5, 3)), [0.0], cfg)
 
 
 def test_registered_target_moves_across_the_view_only():
