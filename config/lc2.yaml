@@ -234,3 +234,4 @@
       min_scan_points: 300  # Fewer scan structure points: not registered. [>= 1]
       max_calibration_residual: 0.2  # Road fit of the monocular depth: largest median absolute log-depth residual. [> 0.0]
       max_score_m: 0.55  # Largest mean truncated distance of an accepted fit. [> 0.0]
+      wait_s: 0.5  # retrieval_node: a descriptor whose range image has not arrived waits this long for it, then is answered unregistered. [>= 0.0]

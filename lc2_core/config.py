@@ -519,6 +519,8 @@ class RegistrationConfig:
                                          "median absolute log-depth residual.", gt=0.0)
     max_score_m: float = _p(0.55, "Largest mean truncated distance of an accepted fit.",
                             gt=0.0)
+    wait_s: float = _p(0.5, "retrieval_node: a descriptor whose range image has not arrived "
+                       "waits this long for it, then is answered unregistered.", ge=0.0)
 
 
 @dataclass(frozen=True)

@@ -62,7 +62,7 @@ LIVE_TOPICS = ("/lc2/odom_corrected", "/lc2/loop_candidates", "/lc2/descriptor",
 
 _SIM_CODE = ("sim", "dataset.py", "sensors.py", "presets", "depth.py", "geometry.py",
              "trajectory.py", "geodesy.py", "msgs.py")
-_DB_CODE = ("database", "model", "depth.py", "projection.py")
+_DB_CODE = ("database", "model", "depth.py", "projection.py", "registration.py")
 
 
 # ------------------------------------------------------------------------------ caching
@@ -136,6 +136,10 @@ def cached_database(cfg: Config, dataset: Path, session: str, cache_dir: str | P
     key = cache_key({"dataset": dataset.name, "session": session,
                      "weights": meta.get("weights_sha256"),
                      "database": dataclasses.asdict(cfg.database) | {"path": ""},
+                     # what the stored registration structure depends on
+                     "structure": {k: getattr(cfg.registration, k) for k in (
+                         "camera_height_m", "min_height_m", "max_height_m", "max_depth_m",
+                         "max_calibration_residual", "max_points")},
                      "code": code_version(_DB_CODE)})
     path = Path(cache_dir) / f"db-{session}-{key}"
     if (path / "manifest.json").is_file():

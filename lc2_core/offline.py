@@ -485,13 +485,21 @@ class OfflinePipeline:
                 continue
             finally:
                 self._timers["encoder"].add(t0)
-            self._retrieve(res.scan_stamp_ns, desc)
+            self._retrieve(res.scan_stamp_ns, desc, res.image)
 
-    def _retrieve(self, stamp_ns: int, desc: np.ndarray) -> None:
+    def _retrieve(self, stamp_ns: int, desc: np.ndarray,
+                  range_image: np.ndarray | None = None) -> None:
+        """Retrieval (and, for a range-image query with ``registration.enabled``, the
+        scan-to-image registration, as the retrieval node does), then the pose graph."""
         self.counts["descriptors"] += 1
         t0 = time.perf_counter()
         try:
             found = self.retrieval.query(desc)
+            if range_image is not None and self.retrieval.registers:
+                found, regs = self.retrieval.register(found, range_image)
+                for r in regs:
+                    if r is not None:
+                        self.counts[f"registration.{r.reason}"] += 1
         except Lc2Error as exc:
             self.drop(getattr(exc, "reason", None) or "bad_descriptor", str(exc))
             return

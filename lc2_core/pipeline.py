@@ -60,7 +60,7 @@ import numpy as np
 from lc2_core.config import Config
 from lc2_core.errors import ProjectionError, StampError
 from lc2_core.keyframes import Keyframe, KeyframeSelector, OdometryGate, StampedPose
-from lc2_core.projection import project
+from lc2_core.projection import project, unproject
 from lc2_core.sensors import lidar_from_config
 
 if TYPE_CHECKING:
@@ -68,6 +68,7 @@ if TYPE_CHECKING:
     from lc2_core.model import LC2Model
     from lc2_core.posegraph.candidates import LoopCandidate
     from lc2_core.posegraph.online import LoopRecord, OnlinePoseGraph
+    from lc2_core.registration import Registration
 
 __all__ = ["EncoderStage", "LoopResult", "OdomResult", "PoseGraphStage", "RangeImageResult",
            "RangeImageStage", "RetrievalStage", "database_encoder_info", "loop_candidates",
@@ -304,6 +305,7 @@ class RetrievalStage:
     def __init__(self, cfg: Config, database: Database | None = None) -> None:
         self._cfg = cfg
         self.db = database if database is not None else self.load(cfg)
+        self._lidar = lidar_from_config(cfg.sensor)
 
     @staticmethod
     def load(cfg: Config) -> Database:
@@ -320,6 +322,56 @@ class RetrievalStage:
         self._cfg = cfg
         if database is not None:
             self.db = database
+
+    @property
+    def registers(self) -> bool:
+        """Whether candidates are registered: ``registration.enabled`` and a database that
+        stores its images' structure points (built from a source that knows its camera)."""
+        return self._cfg.registration.enabled and self.db.structure is not None
+
+    def register(self, candidates: list[Candidate], range_image: np.ndarray
+                 ) -> tuple[list[Candidate], list[Registration | None]]:
+        """Move each candidate's target by its scan-to-image registration.
+
+        The query's range image is turned back into points (:func:`unproject`) and
+        registered to each candidate's stored image structure (yaw priors: the query
+        crops' yaws); a fit that passes its checks moves the candidate's ``xyz`` across the
+        image's view (:func:`~lc2_core.registration.registered_target`). Candidates ranked
+        at or beyond ``pose_graph.loop_top_k`` never become loops and are not registered.
+
+        Args:
+            candidates: the query's candidates (from :meth:`query`).
+            range_image: (H, W) the query's range image (as the range-image stage made it).
+
+        Returns:
+            ``(candidates, one registration per candidate or None where none was tried)``.
+
+        Raises:
+            ProjectionError: not a 2-D range image.
+        """
+        import dataclasses
+        import math
+
+        from lc2_core.model.encoder import crop_offsets_deg
+        from lc2_core.registration import register_scan, registered_target
+
+        cfg = self._cfg
+        pts = unproject(range_image, self._lidar)
+        priors = [math.radians(a) for a in crop_offsets_deg(cfg.retrieval.query_crops)]
+        out: list[Candidate] = []
+        regs: list[Registration | None] = []
+        for c in candidates:
+            img = self.db.structure_points(c.db_index) if self.registers else None
+            if img is None or c.rank >= cfg.pose_graph.loop_top_k:
+                out.append(c)
+                regs.append(None)
+                continue
+            reg = register_scan(img, pts, priors, cfg.registration)
+            xyz = registered_target(np.asarray(c.xyz), c.yaw, reg)
+            out.append(dataclasses.replace(c, xyz=(float(xyz[0]), float(xyz[1]),
+                                                   float(xyz[2]))))
+            regs.append(reg)
+        return out, regs
 
     def query(self, descriptor: np.ndarray) -> list[Candidate]:
         """Candidates of one query, best first (``retrieval.top_k``,

@@ -30,6 +30,7 @@ __all__ = [
     "fov_crops",
     "pixel_coordinates",
     "project",
+    "unproject",
 ]
 
 _PI = np.float32(np.pi)
@@ -157,6 +158,42 @@ def project(points: np.ndarray, lidar: LidarModel, *, height: int = 0, width: in
     index = best & np.int64(0xFFFFFFFF)
     index[empty] = -1
     return RangeImage(rng.reshape(h, w), index.reshape(h, w))
+
+
+def unproject(range_image: np.ndarray, lidar: LidarModel) -> np.ndarray:
+    """Points of a range image made by :func:`project` (without ``ring``), in the sensor
+    frame: each return along its pixel's centre ray, so a point comes back within half a
+    pixel's angle of where it was (its range exactly).
+
+    Rows follow :func:`pixel_coordinates`: the beam table when the image has one row per
+    beam of a non-uniform sensor, else uniform rows over the vertical FoV; columns are
+    ``u = W/2 (1 - az / pi)`` at pixel centres.
+
+    Args:
+        range_image: (H, W) metres, 0 = no return.
+        lidar: the sensor the image was projected with.
+
+    Returns:
+        (K, 3) float32 points, row-major pixel order.
+
+    Raises:
+        ProjectionError: not a 2-D image.
+    """
+    rng = np.asarray(range_image, dtype=np.float32)
+    if rng.ndim != 2:
+        raise ProjectionError(f"range image must be H x W, got shape {rng.shape}")
+    h, w = rng.shape
+    if lidar.uniform or h != lidar.beams:
+        span = np.radians(lidar.fov_up_deg - lidar.fov_down_deg)
+        el = np.radians(lidar.fov_up_deg) - (np.arange(h) + 0.5) * span / h
+    else:
+        el = np.radians(np.asarray(lidar.elevations_deg, dtype=np.float64))
+    rows, cols = np.nonzero(np.isfinite(rng) & (rng > 0))
+    az = np.pi * (1.0 - (2.0 * cols + 1.0) / w)
+    e = el[rows]
+    r = rng[rows, cols].astype(np.float64)
+    return np.stack([r * np.cos(e) * np.cos(az), r * np.cos(e) * np.sin(az), r * np.sin(e)],
+                    axis=1).astype(np.float32)
 
 
 def crop_columns(width: int, hfov_deg: float, yaw_deg: float = 0.0) -> np.ndarray:

@@ -26,6 +26,7 @@ error times the depth. Measured on the benchmark's correct loops: across error m
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -41,9 +42,11 @@ __all__ = [
     "calibrate_disparity",
     "image_structure",
     "register_loop",
+    "register_scan",
     "register_structure",
     "registered_target",
     "scan_structure",
+    "stored_structure",
 ]
 
 
@@ -310,18 +313,63 @@ def register_loop(disparity: np.ndarray, K: np.ndarray, scan_points: np.ndarray,
     cal = calibrate_disparity(disparity, K, cfg.camera_height_m)
     if cal is None or cal.residual > cfg.max_calibration_residual:
         return Registration(False, "calibration", calibration=cal)
-    img = image_structure(disparity, K, cal, cfg, R_body_optical)
+    reg = register_scan(image_structure(disparity, K, cal, cfg, R_body_optical), scan_points,
+                        yaw_priors_rad, cfg)
+    return dataclasses.replace(reg, calibration=cal)
+
+
+def register_scan(image_pts: np.ndarray, scan_points: np.ndarray,
+                  yaw_priors_rad: list[float] | np.ndarray, cfg: RegistrationConfig
+                  ) -> Registration:
+    """Register a query scan to an image's structure points (made already, e.g. stored in
+    the database by :func:`stored_structure`).
+
+    Args:
+        image_pts: (M, 2) the image's structure points.
+        scan_points: (N, 3+) the query scan in the LiDAR frame.
+        yaw_priors_rad: see :func:`register_structure`.
+        cfg: the ``registration`` section.
+
+    Returns:
+        The registration (``ok`` False with ``image_points``, ``scan_points`` or ``score``
+        when a check fails).
+
+    Raises:
+        RegistrationError: bad array shapes.
+    """
+    img = np.asarray(image_pts, dtype=np.float32).reshape(-1, 2)
     scan = scan_structure(scan_points, cfg)
+    n_img = min(len(img), cfg.max_points)
     if len(img) < cfg.min_image_points:
-        return Registration(False, "image_points", n_image_points=len(img),
-                            n_scan_points=len(scan), calibration=cal)
+        return Registration(False, "image_points", n_image_points=n_img,
+                            n_scan_points=len(scan))
     if len(scan) < cfg.min_scan_points:
-        return Registration(False, "scan_points", n_image_points=len(img),
-                            n_scan_points=len(scan), calibration=cal)
+        return Registration(False, "scan_points", n_image_points=n_img,
+                            n_scan_points=len(scan))
     along, across, yaw, score = register_structure(img, scan, yaw_priors_rad, cfg)
     ok = score <= cfg.max_score_m
-    return Registration(ok, "ok" if ok else "score", along, across, yaw, score,
-                        min(len(img), cfg.max_points), len(scan), cal)
+    return Registration(ok, "ok" if ok else "score", along, across, yaw, score, n_img,
+                        len(scan))
+
+
+def stored_structure(disparity: np.ndarray, K: np.ndarray, cfg: RegistrationConfig,
+                     R_body_optical: np.ndarray | None = None) -> np.ndarray:
+    """An image's structure points as a database stores them: (``max_points``, 2) float16,
+    the seeded subsample :func:`register_structure` would take, NaN rows as padding (all
+    NaN when the road fit fails or exceeds ``max_calibration_residual``).
+
+    Raises:
+        RegistrationError: bad shapes or intrinsics.
+    """
+    out = np.full((cfg.max_points, 2), np.nan, dtype=np.float16)
+    cal = calibrate_disparity(disparity, K, cfg.camera_height_m)
+    if cal is None or cal.residual > cfg.max_calibration_residual:
+        return out
+    pts = image_structure(disparity, K, cal, cfg, R_body_optical)
+    if len(pts) > cfg.max_points:
+        pts = pts[np.random.default_rng(0).choice(len(pts), cfg.max_points, replace=False)]
+    out[:len(pts)] = pts
+    return out
 
 
 def registered_target(geotag_xyz: np.ndarray, geotag_yaw: float, reg: Registration

@@ -86,6 +86,7 @@ class NodeDiagnostics:
         self._prev_in: Counter[str] = Counter()
         self._prev_out: Counter[str] = Counter()
         self._drops: Counter[str] = Counter()
+        self._events: Counter[str] = Counter()
         self._prev_drops = 0
         self._latency: deque[float] = deque(maxlen=200)
         self._last_error = ""
@@ -104,6 +105,11 @@ class NodeDiagnostics:
         """Count ``count`` output messages on ``topic``."""
         with self._lock:
             self._outputs[topic] += count
+
+    def event(self, key: str) -> None:
+        """Count an outcome that is not a drop (e.g. ``registration.ok``)."""
+        with self._lock:
+            self._events[key] += 1
 
     def dropped(self, reason: str, detail: str) -> None:
         """Count a dropped input and log it (rate-limited per kind).
@@ -141,12 +147,14 @@ class NodeDiagnostics:
             self._latency.clear()
 
     def snapshot(self) -> dict[str, Any]:
-        """Current counters: ``inputs``, ``outputs``, ``drops`` (dicts), latency, last error."""
+        """Current counters: ``inputs``, ``outputs``, ``drops``, ``events`` (dicts), latency,
+        last error."""
         with self._lock:
             lat = np.asarray(self._latency, dtype=np.float64)
             return {
                 "inputs": dict(self._inputs), "outputs": dict(self._outputs),
-                "drops": dict(self._drops), "last_error": self._last_error,
+                "drops": dict(self._drops), "events": dict(self._events),
+                "last_error": self._last_error,
                 "latency_ms": ({"p50": float(np.percentile(lat, 50)),
                                 "p95": float(np.percentile(lat, 95)),
                                 "max": float(lat.max()), "n": int(lat.size)}
@@ -173,6 +181,7 @@ class NodeDiagnostics:
             new_drops = total_drops - self._prev_drops
             self._prev_drops = total_drops
         values += [(f"drop.{reason}", str(n)) for reason, n in sorted(snap["drops"].items())]
+        values += [(f"event.{key}", str(n)) for key, n in sorted(snap["events"].items())]
         lat = snap["latency_ms"]
         if lat["n"]:
             values += [(f"latency_ms.{k}", f"{lat[k]:.2f}") for k in ("p50", "p95", "max")]

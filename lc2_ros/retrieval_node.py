@@ -14,7 +14,19 @@ yaw        float64 its heading, radians CCW from east (NaN when unknown)
 distance   float32 descriptor distance (0 = identical, 2 = opposite)
 db_index   uint32  row of the image in the database
 rank       uint32  0 = best match of this query
+across     float32 registration: how far x, y were moved across the image's view
+                   (metres, left positive); NaN when the candidate was not registered
 ========== ======= =============================================================
+
+With ``registration.enabled`` and a database that stores its images' structure points
+(built from a dataset folder), the node also subscribes ``lc2/range_image`` (the scans the
+descriptors were made from, matched by stamp; the last ``nodes.pending_scans`` are kept)
+and registers each loop-worthy candidate (``rank < pose_graph.loop_top_k``) to its image
+(:meth:`~lc2_core.pipeline.RetrievalStage.register`): ``x, y, z`` are then the registered
+target. A descriptor that arrives before its range image waits up to
+``registration.wait_s`` for it (the two come from different nodes). Outcomes are counted in
+``/diagnostics`` as ``event.registration.<reason>`` (``ok``, ``score``, ``scan_points``,
+``image_points``, ``no_scan`` when the range image never came).
 
 The database (``database.path``) loads and is verified at start, against the configured
 model's encoder; a failure is one fatal error naming the directory. ``database.path``,
@@ -27,7 +39,10 @@ Dropped inputs: ``wrong_encoding``, ``wrong_descriptor_dim``, ``bad_descriptor``
 
 from __future__ import annotations
 
+import math
 import sys
+import time
+from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -36,7 +51,9 @@ from sensor_msgs.msg import Image, PointCloud2
 from lc2_core.config import Config
 from lc2_core.database import Candidate
 from lc2_core.errors import MessageError
+from lc2_core.msgs import stamp_to_ns
 from lc2_core.pipeline import RetrievalStage
+from lc2_core.registration import Registration
 from lc2_ros.common import InputDropped, Lc2Node, run_node, stream_qos
 from lc2_ros.conversions import array_to_cloud, image_to_array, make_header
 
@@ -49,14 +66,20 @@ MAX_VIEWS = 64
 
 #: Row layout of the ``lc2/loop_candidates`` table.
 CANDIDATE_DTYPE = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("yaw", "<f8"),
-                            ("distance", "<f4"), ("db_index", "<u4"), ("rank", "<u4")])
+                            ("distance", "<f4"), ("db_index", "<u4"), ("rank", "<u4"),
+                            ("across", "<f4")])
 
 
-def candidates_to_table(cands: list[Candidate]) -> np.ndarray:
-    """Candidates -> structured (N,) array in :data:`CANDIDATE_DTYPE`."""
+def candidates_to_table(cands: list[Candidate],
+                        regs: list[Registration | None] | None = None) -> np.ndarray:
+    """Candidates (and their registrations, when made) -> structured (N,) array in
+    :data:`CANDIDATE_DTYPE`."""
     table = np.zeros(len(cands), dtype=CANDIDATE_DTYPE)
     for i, c in enumerate(cands):
-        table[i] = (c.xyz[0], c.xyz[1], c.xyz[2], c.yaw, c.distance, c.db_index, c.rank)
+        reg = regs[i] if regs is not None else None
+        across = reg.across_m if reg is not None and reg.ok else math.nan
+        table[i] = (c.xyz[0], c.xyz[1], c.xyz[2], c.yaw, c.distance, c.db_index, c.rank,
+                    across)
     return table
 
 
@@ -74,8 +97,18 @@ class RetrievalNode(Lc2Node):
             raise
         qos = stream_qos(self.cfg.nodes)
         self.pub = self.create_publisher(PointCloud2, OUT, qos)
+        self._ranges: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._waiting: OrderedDict[int, tuple[float, Any, np.ndarray]] = OrderedDict()
+        if self.stage.registers:
+            self.subscribe(Image, "lc2/range_image", self._on_range, qos, "bad_image")
+            self.create_timer(0.05, self._on_wait_timer)
+        elif self.cfg.registration.enabled:
+            self.get_logger().warning("registration.enabled, but the database stores no image "
+                                      "structure (build it from a dataset folder): loops are "
+                                      "not registered")
         self.subscribe(Image, "lc2/descriptor", self._on_descriptor, qos, "bad_descriptor")
-        self.get_logger().info(f"database {self.stage.describe()}")
+        self.get_logger().info(f"database {self.stage.describe()}"
+                               + (", registering loops" if self.stage.registers else ""))
 
     def apply_live(self, cfg: Config, keys: frozenset[str]) -> None:
         """Swap in a new database / retrieval settings (the database is loaded first)."""
@@ -97,10 +130,56 @@ class RetrievalNode(Lc2Node):
             desc = image_to_array(msg).reshape(msg.height, dim)
         except MessageError as exc:
             raise InputDropped("bad_descriptor", str(exc)) from None
-        table = candidates_to_table(self.stage.query(desc))
-        header = make_header(msg.header.stamp, self.cfg.nodes.map_frame)
+        stamp = stamp_to_ns(msg.header.stamp)
+        if self.stage.registers and stamp not in self._ranges:
+            self._waiting[stamp] = (time.monotonic(), msg.header.stamp, desc)
+            while len(self._waiting) > self.cfg.nodes.pending_scans:
+                self._answer(*self._waiting.popitem(last=False)[1][1:], None)
+            return
+        self._answer(msg.header.stamp, desc, self._ranges.pop(stamp, None))
+
+    def _answer(self, stamp: Any, desc: np.ndarray, range_image: np.ndarray | None) -> None:
+        """Query, register when the range image is at hand, publish the table."""
+        found = self.stage.query(desc)
+        regs = None
+        if self.stage.registers:
+            if range_image is None:
+                self.diag.event("registration.no_scan")
+            else:
+                found, regs = self.stage.register(found, range_image)
+                for r in regs:
+                    if r is not None:
+                        self.diag.event(f"registration.{r.reason}")
+        table = candidates_to_table(found, regs)
+        header = make_header(stamp, self.cfg.nodes.map_frame)
         self.pub.publish(array_to_cloud(table, header))
         self.diag.published(OUT)
+
+    def _on_wait_timer(self) -> None:
+        """Answer, unregistered, the descriptors whose range image did not come in time."""
+        limit = time.monotonic() - self.cfg.registration.wait_s
+        with self._core_lock:
+            while self._waiting and next(iter(self._waiting.values()))[0] <= limit:
+                _, stamp, desc = self._waiting.popitem(last=False)[1]
+                self._answer(stamp, desc, None)
+
+
+    def _on_range(self, msg: Image) -> None:
+        if msg.encoding != "32FC1":
+            raise InputDropped("wrong_encoding", f"range image must be 32FC1, got "
+                               f"{msg.encoding!r}")
+        try:
+            img = image_to_array(msg)
+        except MessageError as exc:
+            raise InputDropped("malformed_image", str(exc)) from None
+        stamp = stamp_to_ns(msg.header.stamp)
+        waiting = self._waiting.pop(stamp, None)
+        if waiting is not None:
+            self._answer(waiting[1], waiting[2], img)
+            return
+        self._ranges[stamp] = img
+        while len(self._ranges) > self.cfg.nodes.pending_scans:
+            self._ranges.popitem(last=False)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -45,7 +45,8 @@ def rclpy_context():
 
 def _self_database(dataset: Path, session: str, cfg, out: Path) -> Path:
     """A database of ``session``'s own *range* descriptors at its image instants, geotagged
-    with its (noisy) GNSS geotags and labelled as the model's disparity encoder.
+    with its (noisy) GNSS geotags and labelled as the model's disparity encoder; its images'
+    registration structure is stored too (used when ``registration.enabled``).
 
     Retrieval then finds the revisited places whatever the shipped model's training, so
     pipeline tests exercise loops, rejection and correction for real, independently of the
@@ -56,10 +57,14 @@ def _self_database(dataset: Path, session: str, cfg, out: Path) -> Path:
     from lc2_core.database import EncoderInfo, PartData, create_database
     from lc2_core.dataset import open_dataset
     from lc2_core.model import load_model
+    from lc2_core.registration import stored_structure
 
     ds = open_dataset(dataset)
     s = ds.session(session)
     model = load_model(None, cfg.model)
+    rot = ds.camera.T_lidar_camera[:3, :3]
+    structure = np.stack([stored_structure(np.asarray(d, np.float32), ds.camera.K,
+                                           cfg.registration, rot) for d in s.disparity])
     x = np.stack([model.prepare_range(np.asarray(s.range_images[i], np.float32),
                                       cfg.camera.hfov_deg, cfg.camera.yaw_deg)
                   for i in s.image_scan_index])
@@ -67,7 +72,8 @@ def _self_database(dataset: Path, session: str, cfg, out: Path) -> Path:
     part = PartData(session, f"range descriptors of {session}",
                     model.range_encoder.encode(x).astype(np.float32),
                     np.column_stack([g.stamps, g.latlonalt, g.xyz, g.yaw]),
-                    [f"{session}/{j:06d}" for j in range(len(s.image_scan_index))])
+                    [f"{session}/{j:06d}" for j in range(len(s.image_scan_index))],
+                    structure, {"camera_height_m": cfg.registration.camera_height_m})
     create_database(out, part, EncoderInfo.of(model, "disparity"), tuple(ds.origin))
     return out
 

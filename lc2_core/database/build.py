@@ -6,6 +6,11 @@ Images become disparity by their source's kind: ``disparity`` as is, ``depth`` i
 through SGBM. The encoder's ``prepare_disparity`` then normalises (shared depth domain) and
 resizes to the network input. Nothing is written until every image is encoded, so an
 interrupted build leaves the disk as it was.
+
+A source that knows its camera (a ``camera`` attribute with ``K`` and ``T_lidar_camera``:
+dataset folders) also gets each image's bird's-eye structure points stored
+(:func:`lc2_core.registration.stored_structure`), which the relocalizer needs for
+scan-to-image registration (``registration.enabled``).
 """
 
 from __future__ import annotations
@@ -33,7 +38,8 @@ from lc2_core.database.store import (
     load_database,
 )
 
-__all__ = ["BuildStats", "append_source", "build_database", "encode_source", "to_disparity"]
+__all__ = ["BuildStats", "append_source", "build_database", "encode_source",
+           "structure_params", "to_disparity"]
 
 log = logging.getLogger(__name__)
 
@@ -80,19 +86,45 @@ def to_disparity(sample: Sample, kind: str, cfg: Config,
     return np.where(valid, d, np.float32(0))
 
 
+def structure_params(source: ImageSource, cfg: Config) -> dict[str, Any] | None:
+    """What the manifest records about a part's structure points, or None when the source
+    does not know its camera (then no structure is stored)."""
+    cam = getattr(source, "camera", None)
+    if cam is None:
+        return None
+    r = cfg.registration
+    return {"camera_height_m": r.camera_height_m, "min_height_m": r.min_height_m,
+            "max_height_m": r.max_height_m, "max_depth_m": r.max_depth_m,
+            "max_calibration_residual": r.max_calibration_residual, "points": r.max_points,
+            "K": np.asarray(cam.K, dtype=np.float64).tolist(),
+            "R_body_optical": np.asarray(cam.T_lidar_camera, dtype=np.float64)[:3, :3].tolist()}
+
+
+def _part(source: ImageSource, cfg: Config, desc: np.ndarray, geo: np.ndarray,
+          names: list[str], structure: np.ndarray | None) -> PartData:
+    return PartData(source.name, source.description, desc, geo, names, structure,
+                    structure_params(source, cfg) if structure is not None else None)
+
+
 def encode_source(source: ImageSource, model: Any, cfg: Config, *,
                   plugin: DepthPlugin | None = None, progress: bool = True
-                  ) -> tuple[np.ndarray, np.ndarray, list[str], BuildStats]:
+                  ) -> tuple[np.ndarray, np.ndarray, list[str], BuildStats, np.ndarray | None]:
     """Encode every image of ``source`` with ``model.disparity_encoder`` in batches.
 
     Returns:
-        descriptors (n, D) float32, geotags (n, 8) as the source gives them, names, stats.
+        descriptors (n, D) float32, geotags (n, 8) as the source gives them, names, stats,
+        and the (n, P, 2) float16 structure points when the source knows its camera (else
+        None).
 
     Raises:
         SourceError: the source yields no image.
     """
     from tqdm import tqdm
 
+    from lc2_core.registration import stored_structure
+
+    cam = getattr(source, "camera", None)
+    structure: list[np.ndarray] = []
     enc = model.disparity_encoder
     batch_size = cfg.database.batch_size
     descs: list[np.ndarray] = []
@@ -104,6 +136,9 @@ def encode_source(source: ImageSource, model: Any, cfg: Config, *,
               disable=not progress, dynamic_ncols=True) as bar:
         for sample in source:
             disp = to_disparity(sample, source.kind, cfg, plugin)
+            if cam is not None:
+                structure.append(stored_structure(disp, cam.K, cfg.registration,
+                                                  cam.T_lidar_camera[:3, :3]))
             batch.append(np.asarray(model.prepare_disparity(disp), dtype=np.float32))
             geotags.append(np.asarray(sample.geotag, dtype=np.float64))
             names.append(sample.name)
@@ -123,7 +158,8 @@ def encode_source(source: ImageSource, model: Any, cfg: Config, *,
     stats = BuildStats(len(names), skipped, seconds)
     log.info("encoded %d images of %s in %.1f s (%.1f img/s)%s", stats.count, source.name,
              seconds, stats.images_per_s, f", {skipped} skipped" if skipped else "")
-    return np.concatenate(descs), np.stack(geotags), names, stats
+    return (np.concatenate(descs), np.stack(geotags), names, stats,
+            np.stack(structure) if cam is not None else None)
 
 
 def build_database(out: str | Path, source: ImageSource, model: Any, cfg: Config, *,
@@ -146,10 +182,10 @@ def build_database(out: str | Path, source: ImageSource, model: Any, cfg: Config
         DatabaseError / SourceError: see :func:`create_database` and the sources.
     """
     info = EncoderInfo.of(model, "disparity")
-    desc, geo, names, stats = encode_source(source, model, cfg, plugin=plugin,
-                                            progress=progress)
+    desc, geo, names, stats, structure = encode_source(source, model, cfg, plugin=plugin,
+                                                       progress=progress)
     geo = harmonise_geotags(geo, source.origin, source.origin)
-    part = PartData(source.name, source.description, desc, geo, names)
+    part = _part(source, cfg, desc, geo, names, structure)
     db = create_database(out, part, info, source.origin, overwrite=overwrite,
                          index=index_spec(cfg.database, index))
     return db, stats
@@ -166,8 +202,8 @@ def append_source(path: str | Path, source: ImageSource, model: Any, cfg: Config
     """
     info = EncoderInfo.of(model, "disparity")
     current = load_database(path, encoder=info)
-    desc, geo, names, stats = encode_source(source, model, cfg, plugin=plugin,
-                                            progress=progress)
+    desc, geo, names, stats, structure = encode_source(source, model, cfg, plugin=plugin,
+                                                       progress=progress)
     geo = harmonise_geotags(geo, source.origin, current.origin)
-    part = PartData(source.name, source.description, desc, geo, names)
+    part = _part(source, cfg, desc, geo, names, structure)
     return append_database(path, part, info), stats

@@ -262,7 +262,13 @@ def _guess_kind(img: np.ndarray) -> str:
 
 
 class DatasetSource:
-    """The camera disparity images of one session of an lc2 dataset folder."""
+    """The camera disparity images of one session of an lc2 dataset folder.
+
+    Attributes:
+        camera: the dataset's camera (intrinsics of the disparity images and its mounting),
+            which lets a build store each image's registration structure (sources without
+            a ``camera`` attribute build databases without it).
+    """
 
     kind = "disparity"
 
@@ -274,6 +280,7 @@ class DatasetSource:
         self.name = session
         self.description = f"dataset:{Path(path).resolve()}#{session}"
         self.origin: tuple[float, float, float] | None = tuple(ds.origin)  # type: ignore[assignment]
+        self.camera = ds.camera
         geo = self._session.geotags
         n = self._session.disparity.shape[0]
         if len(geo) != n:

@@ -7,6 +7,9 @@ A database is a directory::
       p<k>-<tag>-descriptors.npy  (n, D) float32, L2-normalised descriptors of one part
       p<k>-<tag>-geotags.npy      (n, 8) float64: stamp, lat, lon, alt, x, y, z, yaw
       p<k>-<tag>-names.npy        (n,) bytes (UTF-8): where each entry came from
+      p<k>-<tag>-structure.npy    optional (n, P, 2) float16: each image's bird's-eye
+                                  structure points for scan-to-image registration
+                                  (lc2_core.registration; NaN rows pad to P)
       index-<kind>-<tag>.faiss    optional ANN index over all parts (faiss serialisation)
 
 A *part* is one appended image session. Array files are immutable once written and
@@ -67,7 +70,7 @@ FORMAT = "lc2-database"
 VERSION = 1
 #: Columns of every ``geotags`` array.
 GEOTAG_COLUMNS = ("stamp", "lat", "lon", "alt", "x", "y", "z", "yaw")
-_OWNED = re.compile(r"^(p\d{4}-[0-9a-f]{8}-(descriptors|geotags|names)\.npy"
+_OWNED = re.compile(r"^(p\d{4}-[0-9a-f]{8}-(descriptors|geotags|names|structure)\.npy"
                     r"|index-(ivf|hnsw)-[0-9a-f]{8}\.faiss)$")
 _UNIT_TOL = 1e-3
 _LOCK = ".lc2-writer.lock"
@@ -121,6 +124,10 @@ class PartData:
         descriptors: (n, D) float32, L2-normalised.
         geotags: (n, 8) float64 in :data:`GEOTAG_COLUMNS` order (NaN = unknown).
         names: n entry names (file names, ``session/index``, ``topic@stamp``).
+        structure: optional (n, P, 2) float16 bird's-eye structure points per image (NaN
+            rows are padding; :func:`lc2_core.registration.image_structure`).
+        structure_params: how ``structure`` was made (recorded in the manifest; the
+            registration settings and the camera intrinsics).
     """
 
     name: str
@@ -128,6 +135,8 @@ class PartData:
     descriptors: np.ndarray
     geotags: np.ndarray
     names: list[str]
+    structure: np.ndarray | None = None
+    structure_params: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         d, g = self.descriptors, self.geotags
@@ -148,6 +157,11 @@ class PartData:
                                 f"(norms {norms.min():.4f}..{norms.max():.4f})")
         if not np.isfinite(g[:, 4:6]).all():
             raise DatabaseError(f"part {self.name!r}: every entry needs a finite local x, y")
+        st = self.structure
+        if st is not None and (st.dtype != np.float16 or st.ndim != 3
+                               or st.shape[0] != d.shape[0] or st.shape[2] != 2):
+            raise DatabaseError(f"part {self.name!r}: structure must be float16 "
+                                f"({d.shape[0]}, P, 2), got {st.dtype} {st.shape}")
 
 
 @dataclass(frozen=True)
@@ -348,16 +362,20 @@ class Database:
         geotags: (N, 8) float64 in :data:`GEOTAG_COLUMNS` order.
         names_raw: (N,) UTF-8 bytes per entry (see :meth:`name`).
         ann: the deserialised faiss index when the database has one, else ``None``.
+        structure: (N, P, 2) float16 structure points for registration (NaN = padding)
+            when every part has them, else ``None``.
     """
 
     def __init__(self, path: Path, manifest: dict[str, Any], descriptors: np.ndarray,
-                 geotags: np.ndarray, names_raw: np.ndarray, ann: Any | None) -> None:
+                 geotags: np.ndarray, names_raw: np.ndarray, ann: Any | None,
+                 structure: np.ndarray | None = None) -> None:
         self.path = path
         self.manifest = manifest
         self.descriptors = descriptors
         self.geotags = geotags
         self.names_raw = names_raw
         self.ann = ann
+        self.structure = structure
         self._tree: Any = None
 
     def __len__(self) -> int:
@@ -415,6 +433,14 @@ class Database:
         """(N,) camera heading, radians CCW from east (NaN when unknown)."""
         return self.geotags[:, 7]
 
+    def structure_points(self, i: int) -> np.ndarray | None:
+        """(M, 2) float32 structure points of entry ``i`` (image level frame, x forward,
+        y left), or ``None`` when the database has none."""
+        if self.structure is None:
+            return None
+        pts = np.asarray(self.structure[i], dtype=np.float32)
+        return pts[np.isfinite(pts[:, 0])]
+
     def name(self, i: int) -> str:
         """Name of entry ``i`` (file name, ``session/index`` or ``topic@stamp``)."""
         return bytes(self.names_raw[i]).decode("utf-8")
@@ -440,8 +466,8 @@ class Database:
 
 
 def _load_parts(path: Path, man: Mapping[str, Any], verify: bool
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    desc, geo, names = [], [], []
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    desc, geo, names, structure = [], [], [], []
     for part in man["parts"]:
         arrays = {kind: _read_npy(path / fname, man["files"][fname], verify)
                   for kind, fname in part["files"].items()}
@@ -460,6 +486,12 @@ def _load_parts(path: Path, man: Mapping[str, Any], verify: bool
                                  f"{g.dtype} {g.shape}")
         if n.dtype.kind != "S":
             raise IntegrityError(f"{path}: part {part.get('name')!r} names are {n.dtype}")
+        st = arrays.get("structure")
+        if st is not None and (st.dtype != np.float16 or st.ndim != 3
+                               or st.shape[0] != part["count"] or st.shape[2] != 2):
+            raise IntegrityError(f"{path}: part {part.get('name')!r} structure is "
+                                 f"{st.dtype} {st.shape}, expected float16 (n, P, 2)")
+        structure.append(st)
         desc.append(d)
         geo.append(g)
         names.append(n)
@@ -471,9 +503,14 @@ def _load_parts(path: Path, man: Mapping[str, Any], verify: bool
         raise IntegrityError(f"{path}: the database has no parts")
     width = max(n.dtype.itemsize for n in names)
     cat = (lambda xs: xs[0]) if len(desc) == 1 else np.concatenate
+    st_all = None
+    if all(st is not None for st in structure):
+        p = max(st.shape[1] for st in structure)
+        st_all = cat([np.pad(st, ((0, 0), (0, p - st.shape[1]), (0, 0)),
+                             constant_values=np.nan) for st in structure])
     return (cat(desc), cat(geo),
             names[0] if len(names) == 1 else np.concatenate([n.astype(f"S{width}")
-                                                             for n in names]))
+                                                             for n in names]), st_all)
 
 
 def load_database(path: str | Path, *, encoder: Any | None = None,
@@ -496,7 +533,7 @@ def load_database(path: str | Path, *, encoder: Any | None = None,
     man = read_manifest(path)
     if encoder is not None:
         _check_encoder(man, path, EncoderInfo.of(encoder, man["modality"]))
-    desc, geo, names = _load_parts(path, man, verify)
+    desc, geo, names, structure = _load_parts(path, man, verify)
     ann = None
     if man.get("index"):
         from lc2_core.database.search import read_index_file
@@ -509,7 +546,7 @@ def load_database(path: str | Path, *, encoder: Any | None = None,
         if ann.ntotal != man["count"] or ann.d != man["dim"]:
             raise IntegrityError(f"{path}: index holds {ann.ntotal} x {ann.d}, database is "
                                  f"{man['count']} x {man['dim']}")
-    return Database(path, man, desc, geo, names, ann)
+    return Database(path, man, desc, geo, names, ann, structure)
 
 
 # ------------------------------------------------------------------------------- writing
@@ -571,6 +608,8 @@ def _write_part(stage: Path, written: list[str], seq: int, part: PartData
     width = max(1, max(len(n) for n in encoded))
     arrays = {"descriptors": part.descriptors, "geotags": part.geotags,
               "names": np.array(encoded, dtype=f"S{width}")}
+    if part.structure is not None:
+        arrays["structure"] = part.structure
     files, entries = {}, {}
     for kind, arr in arrays.items():
         fname = f"{tag}-{kind}.npy"
@@ -579,6 +618,8 @@ def _write_part(stage: Path, written: list[str], seq: int, part: PartData
         files[kind] = fname
     meta = {"name": part.name, "source": part.source, "count": int(part.descriptors.shape[0]),
             "created": _now(), "files": files}
+    if part.structure is not None:
+        meta["structure"] = dict(part.structure_params or {})
     return meta, entries
 
 

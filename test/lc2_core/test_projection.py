@@ -11,7 +11,14 @@ import pytest
 from lc2_core.camera import project_to_image, read_kitti_lidar_to_image
 from lc2_core.errors import ProjectionError
 from lc2_core.pointio import load_points
-from lc2_core.projection import crop_columns, crop_fov, fov_crops, pixel_coordinates, project
+from lc2_core.projection import (
+    crop_columns,
+    crop_fov,
+    fov_crops,
+    pixel_coordinates,
+    project,
+    unproject,
+)
 from lc2_core.sensors import LidarModel, preset
 
 
@@ -145,3 +152,29 @@ def test_real_kitti_points_project_into_the_image(real_data: Path) -> None:
     # the HDL-64E preset images the same cloud: all rows inside its +2 / -24.8 deg FoV
     img = project(xyz, preset("hdl-64e"))
     assert img.valid.sum() > 0.9 * len(np.unique(img.index[img.valid]))
+
+
+@pytest.mark.parametrize(("name", "height", "width"), [("os1-64", 0, 0), ("hdl-64e", 0, 0),
+                                                       ("os1-64", 32, 512)])
+def test_unproject_inverts_project(name: str, height: int, width: int) -> None:
+    """Every kept return comes back at its range, within half a pixel of its direction."""
+    lidar = preset(name)
+    rng = np.random.default_rng(3)
+    n = 4000
+    az = rng.uniform(-np.pi, np.pi, n)
+    el = np.radians(rng.uniform(lidar.fov_down_deg + 0.5, lidar.fov_up_deg - 0.5, n))
+    r = rng.uniform(2, 60, n)
+    pts = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], 1)
+    img = project(pts, lidar, height=height, width=width)
+    back = unproject(img.range, lidar)
+    src = pts[img.index[img.index >= 0]]  # row-major pixel order, as unproject returns
+    assert len(back) == len(src) > 1000
+    np.testing.assert_allclose(np.linalg.norm(back, axis=1), np.linalg.norm(src, axis=1),
+                               rtol=1e-5)
+    w = img.range.shape[1]
+    cos = np.sum(back * src, axis=1) / np.linalg.norm(back, axis=1) / np.linalg.norm(src, axis=1)
+    ang = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    step = max(360.0 / w, (lidar.fov_up_deg - lidar.fov_down_deg) / img.range.shape[0])
+    assert np.percentile(ang, 99) < step  # nearest-beam rows of a non-uniform table: ~1 px
+    with pytest.raises(ProjectionError, match="H x W"):
+        unproject(np.zeros(5), lidar)

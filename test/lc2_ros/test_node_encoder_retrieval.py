@@ -148,7 +148,8 @@ def test_retrieval_node_candidates_table(ros: Any, tiny_model_dir: Path,
     assert msg.header.frame_id == "map" and msg.header.stamp.sec == 9
     table = cloud_to_array(msg)
     assert [f.name for f in msg.fields] == ["x", "y", "z", "yaw", "distance", "db_index",
-                                            "rank"]
+                                            "rank", "across"]
+    assert np.isnan(table["across"]).all()  # registration is off
     assert table.shape == (3,)
     assert table["db_index"][0] == 17 and list(table["rank"]) == [0, 1, 2]
     assert table["x"][0] == pytest.approx(34.0) and table["y"][0] == pytest.approx(1.0)
@@ -225,3 +226,104 @@ def test_retrieval_refuses_database_of_another_encoder(
                        tmp_path / "other")
     with pytest.raises(DatabaseError, match="built with encoder"):
         RetrievalNode(context=rclpy_context, parameter_overrides=_params(other, tiny_database))
+
+
+def _walls(across: float = 0.0) -> np.ndarray:
+    """Bird's-eye points of a street (facades at y = +7 / -6 with gaps, two parked cars),
+    shifted by ``across`` in y."""
+    xs = np.arange(2.0, 38.0, 0.2)
+    left = xs[(xs < 12) | (xs > 17)]
+    right = xs[(xs < 22) | (xs > 26)]
+    cars = [np.c_[np.arange(x0, x0 + 4.4, 0.2), np.full(22, y0)] for x0, y0 in ((6, 4.3),
+                                                                                  (28, -4.4))]
+    pts = np.concatenate([np.c_[left, np.full(len(left), 7.0)],
+                          np.c_[right, np.full(len(right), -6.0)], *cars])
+    return pts + np.array([0.0, across])
+
+
+def _street_scan_image(across: float) -> np.ndarray:
+    """The range image of a LiDAR 1.8 m above a road, ``across`` metres left of the
+    street's camera line: the walls extruded 0.7-3.5 m above the road, plus the road."""
+    from lc2_core.projection import project
+    from lc2_core.sensors import preset
+
+    walls = _walls(-across)
+    z = np.arange(0.7, 3.6, 0.1) - 1.8
+    pts = np.concatenate([np.c_[np.repeat(walls, len(z), 0), np.tile(z, len(walls))]])
+    g = np.random.default_rng(0).uniform(-20, 20, (20000, 2))
+    pts = np.concatenate([pts, np.c_[g, np.full(len(g), -1.8)]])
+    return project(pts, preset("os1-64")).range
+
+
+@pytest.fixture(scope="module")
+def street_database(tiny_model_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 10-entry database whose images all store the street's structure points."""
+    from lc2_core.database import EncoderInfo, PartData, create_database
+    from lc2_core.model import load_model
+
+    model = load_model(tiny_model_dir, ModelConfig(inference="eager"))
+    rng = np.random.default_rng(1)
+    disp = rng.uniform(0.05, 1.0, (10, 48, 64)).astype(np.float32)
+    desc = model.disparity_encoder.encode(np.stack([model.prepare_disparity(d) for d in disp]))
+    geo = np.zeros((10, 8))
+    geo[:, 4] = np.arange(10.0) * 5.0
+    st = np.full((10, 1500, 2), np.nan, np.float16)
+    w = _walls()
+    st[:, :len(w)] = w
+    part = PartData("day", "test", desc.astype(np.float32), geo, [f"img{i}" for i in range(10)],
+                    st, {"camera_height_m": 1.7})
+    path = tmp_path_factory.mktemp("street") / "db"
+    create_database(path, part, EncoderInfo.of(model, "disparity"), None)
+    return path
+
+
+def test_retrieval_node_registers_loops(ros: Any, tiny_model_dir: Path,
+                                        street_database: Path) -> None:
+    """With registration on, the best candidate's target moves across the image's view by
+    the measured offset (equal to the core's), and the outcomes are counted."""
+    node = ros.add(RetrievalNode(context=ros.context, namespace=ros.ns,
+        parameter_overrides=_params(tiny_model_dir, street_database,
+                                    **{"retrieval.top_k": 2, "registration.enabled": True,
+                                       "registration.wait_s": 3.0})))
+    assert node.stage.registers
+    out = ros.collect(PointCloud2, "lc2/loop_candidates")
+    ranges = ros.publisher(Image, "lc2/range_image")
+    desc = ros.publisher(Image, "lc2/descriptor")
+    rng_img = _street_scan_image(1.5)
+    query = node.stage.db.descriptors[4].reshape(1, -1).astype(np.float32)
+    ranges.publish(array_to_image(rng_img, make_header(7 * S, "os_lidar"), "32FC1"))
+    assert ros.spin_until(lambda: node.diag.snapshot()["inputs"].get("lc2/range_image") == 1)
+    desc.publish(array_to_image(query, make_header(7 * S, "os_lidar"), "32FC1"))
+    # a descriptor whose range image never came: not registered, counted
+    desc.publish(array_to_image(query, make_header(8 * S, "os_lidar"), "32FC1"))
+    assert ros.spin_until(lambda: len(out) == 2)
+    first, second = (cloud_to_array(m) for m in out)
+    assert first["db_index"][0] == 4 and first["across"][0] == pytest.approx(1.5, abs=0.3)
+    assert first["y"][0] == pytest.approx(first["across"][0], abs=1e-5)  # heading 0: +y
+    assert first["x"][0] == pytest.approx(20.0)
+    assert np.isnan(first["across"][1])  # rank 1 >= pose_graph.loop_top_k: never a loop
+    assert np.isnan(second["across"]).all() and second["y"][0] == 0.0
+    assert node.diag.snapshot()["events"] == {"registration.ok": 1,
+                                              "registration.no_scan": 1}
+    # the descriptor before its range image (they come from different nodes): it waits
+    desc.publish(array_to_image(query, make_header(9 * S, "os_lidar"), "32FC1"))
+    assert ros.spin_until(lambda: node.diag.snapshot()["inputs"].get("lc2/descriptor") == 3)
+    ranges.publish(array_to_image(rng_img, make_header(9 * S, "os_lidar"), "32FC1"))
+    assert ros.spin_until(lambda: len(out) == 3)
+    third = cloud_to_array(out[2])
+    assert out[2].header.stamp.sec == 9 and third["across"][0] == first["across"][0]
+    cfg = _cfg(tiny_model_dir, street_database)
+    cfg = dataclasses.replace(cfg, registration=dataclasses.replace(cfg.registration,
+                                                                    enabled=True),
+                              retrieval=dataclasses.replace(cfg.retrieval, top_k=2))
+    stage = RetrievalStage(cfg)
+    ref, regs = stage.register(stage.query(query), rng_img)
+    assert first["y"][0] == pytest.approx(ref[0].xyz[1]) and regs[1] is None
+
+
+def test_retrieval_node_without_structure_does_not_register(
+        ros: Any, tiny_model_dir: Path, tiny_database: Path) -> None:
+    node = ros.add(RetrievalNode(context=ros.context, namespace=ros.ns,
+        parameter_overrides=_params(tiny_model_dir, tiny_database,
+                                    **{"registration.enabled": True})))
+    assert not node.stage.registers

@@ -48,7 +48,7 @@ def _trajectories(n: int = 160) -> tuple[list[np.ndarray], list[np.ndarray]]:
 def _table(stamp: int, rows: list[tuple[float, float, int]]) -> PointCloud2:
     table = np.zeros(len(rows), CANDIDATE_DTYPE)
     for r, (x, y, db) in enumerate(rows):
-        table[r] = (x, y, 0.0, np.nan, 0.3, db, r)
+        table[r] = (x, y, 0.0, np.nan, 0.3, db, r, np.nan)
     return array_to_cloud(table, make_header(stamp, "map"))
 
 

@@ -28,6 +28,8 @@ TINY = {
     # a 150 m route: bootstrap on loops 30 m apart (default 100 m, which under load put the
     # live bootstrap after the last odometry sample)
     "pose_graph": {"online_min_loops": 5, "online_min_span_m": 30.0},
+    # loops registered to their images (the retrieval node also takes lc2/range_image)
+    "registration": {"enabled": True},
 }
 
 
@@ -67,6 +69,11 @@ def test_offline_equals_live(self_database, own_ros_domain: int, tmp_path: Path)
         [(round(c.query_stamp, 6), c.db_index, c.rank) for c in off.candidates]
     np.testing.assert_allclose([c.distance for c in live.candidates],
                                [c.distance for c in off.candidates], atol=1e-4)
+    # the same registered targets (with this 16-beam LiDAR 7 of the 26 best matches pass
+    # the fit's checks: sparse scans score worse)
+    assert off.counts["registration.ok"] >= 3
+    np.testing.assert_allclose([c.xyz for c in live.candidates],
+                               [c.xyz for c in off.candidates], atol=1e-6)
     # same accepted loops, same verdicts
     assert len(off.accepted) >= 5
     assert [(r.keyframe, r.candidate.db_index, r.status) for r in live.loops] == \

@@ -47,9 +47,23 @@ def test_db_build_from_dataset_session_and_append(tmp_path: Path, model, make_da
     for i in (0, 5, 11):  # a stored image retrieves itself at rank 1
         res = search(db, _query(model, disp["day2"][i].astype(np.float16)), 3)
         assert res.indices[0, 0] == i and res.distances[0, 0] < 1e-3
+    # the dataset knows its camera: each image's registration structure is stored, as
+    # stored_structure makes it from the (float16-stored) disparity
+    from lc2_core.dataset import open_dataset
+    from lc2_core.registration import stored_structure
+
+    cam = open_dataset(tmp_path / "ds").camera
+    assert db.structure.shape == (12, CFG.registration.max_points, 2)
+    want = stored_structure(disp["day2"][4].astype(np.float16).astype(np.float32), cam.K,
+                            CFG.registration, cam.T_lidar_camera[:3, :3])
+    np.testing.assert_array_equal(db.structure[4], want)
+    part = json.loads((tmp_path / "db" / "manifest.json").read_text())["parts"][0]
+    assert part["structure"]["camera_height_m"] == CFG.registration.camera_height_m
+    np.testing.assert_allclose(part["structure"]["K"], cam.K)
     db = load_database(tmp_path / "db", encoder=model)
     db, _ = append_source(tmp_path / "db", DatasetSource(tmp_path / "ds", "day3"), model, CFG,
                           progress=False)
+    assert db.structure.shape == (17, CFG.registration.max_points, 2)
     assert len(db) == 17 and db.part_of(12) == "day3" and db.name(12) == "day3/000000"
     np.testing.assert_allclose(db.xyz[12:, 0], 100 + 3.0 * np.arange(5), atol=1e-3)
     res = search(db, _query(model, disp["day3"][2].astype(np.float16)), 1)
@@ -104,6 +118,7 @@ def test_db_build_from_folder_npy_png_tiff(tmp_path: Path, model, make_dispariti
     src = FolderSource(img, tmp_path / "geo.csv", name="walk")
     assert src.kind == "disparity" and len(src) == 3 and src.origin is None
     db, _ = build_database(tmp_path / "db", src, model, CFG, progress=False)
+    assert db.structure is None  # a folder of images has no known camera
     assert db.origin is None and [db.name(i) for i in range(3)] == ["a.npy", "b.png", "c.tiff"]
     np.testing.assert_allclose(db.xyz[:, 0], [0, 10, 20])
     for i in range(3):  # PNG integers are disparity x 1000: scale-free, same descriptor

@@ -263,3 +263,46 @@ def test_best_of_rows_keeps_each_entry_at_its_nearest_row() -> None:
     padded = best_of_rows(SearchResult(np.array([[3, -1]]), np.array([[0.4, np.inf]],
                                                                      np.float32)), 2)
     assert padded.indices.tolist() == [[3, -1]] and np.isinf(padded.distances[0, 1])
+
+
+def _with_structure(part: PartData, points: int, seed: int) -> PartData:
+    """The part with (n, points, 2) float16 structure, the last rows of each NaN padding."""
+    rng = np.random.default_rng(seed)
+    st = rng.uniform(-20, 40, (len(part.names), points, 2)).astype(np.float16)
+    st[:, points - 3:] = np.nan
+    return PartData(part.name, part.source, part.descriptors, part.geotags, part.names, st,
+                    {"camera_height_m": 1.7, "points": points})
+
+
+def test_db_structure_round_trip_and_append(tmp_path: Path) -> None:
+    path = tmp_path / "db"
+    a = _with_structure(_part("day1", 12, 1), 40, 1)
+    create_database(path, a, ENC, ORIGIN)
+    db = load_database(path, encoder=ENC)
+    np.testing.assert_array_equal(db.structure, a.structure)
+    pts = db.structure_points(5)
+    assert pts.dtype == np.float32 and pts.shape == (37, 2)  # the padding is dropped
+    np.testing.assert_array_equal(pts, a.structure[5, :37].astype(np.float32))
+    man = json.loads((path / "manifest.json").read_text())
+    assert man["parts"][0]["structure"] == {"camera_height_m": 1.7, "points": 40}
+    assert verify_database(path).ok
+    # a second part with more points: padded with NaN to the widest
+    b = _with_structure(_part("day2", 8, 2, x0=500.0), 60, 2)
+    db = append_database(path, b, ENC)
+    assert db.structure.shape == (20, 60, 2)
+    np.testing.assert_array_equal(db.structure_points(3), a.structure[3, :37].astype(np.float32))
+    np.testing.assert_array_equal(db.structure_points(12), b.structure[0, :57].astype(np.float32))
+    # a part without structure: the database as a whole has none
+    db = append_database(path, _part("night", 5, 3, x0=900.0), ENC)
+    assert db.structure is None and db.structure_points(0) is None
+    assert verify_database(path).ok
+
+
+def test_db_structure_shape_checked(tmp_path: Path) -> None:
+    part = _part("day1", 6, 4)
+    with pytest.raises(DatabaseError, match="structure must be float16"):
+        PartData(part.name, part.source, part.descriptors, part.geotags, part.names,
+                 np.zeros((6, 10, 2), np.float32))
+    with pytest.raises(DatabaseError, match="structure must be float16"):
+        PartData(part.name, part.source, part.descriptors, part.geotags, part.names,
+                 np.zeros((5, 10, 2), np.float16))
