@@ -236,7 +236,11 @@ class PoseGraphConfig:
     rejection_rounds: int = _p(5, "Rounds of optimise / test / re-select loops.", ge=1, le=100)
     anchor_sigma_m: float = _p(1000.0, "Position sigma of the weak prior on the first "
                                "keyframe (fixes the gauge before any loop).", gt=0.0)
-    anchor_rot_sigma: float = _p(3.0, "Rotation sigma (rad) of that prior.", gt=0.0)
+    anchor_rot_sigma: float = _p(3.0, "Yaw sigma (rad) of that prior.", gt=0.0)
+    anchor_tilt_sigma: float = _p(0.01, "Roll / pitch sigma (rad) of that prior: the odom "
+                                  "frame's z is up (REP-105), so the tilt is known; loose, "
+                                  "a tight loop_sigma lets geotag altitude noise pitch the "
+                                  "whole graph.", gt=0.0)
     pcm_drift: float = _p(0.05, "PCM: odometry drift allowed per metre travelled between "
                           "two loops' keyframes.", ge=0.0)
     online_check_every: int = _p(10, "Online: rerun the rejection every this many keyframes "

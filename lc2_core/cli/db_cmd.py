@@ -163,7 +163,13 @@ def _summary(db: Any) -> str:
              f"  format {man['format']} v{man['version']}, created {man.get('created')}, "
              f"modified {man.get('modified')}"]
     for p in man["parts"]:
-        lines.append(f"  part {p['name']}: {p['count']} entries from {p['source']}")
+        lines.append(f"  part {p['name']}: {p['count']} entries from {p['source']}"
+                     + (", with registration structure" if "structure" in p else ""))
+    if db.structure is not None:
+        lines.append(f"  registration structure: up to {db.structure.shape[1]} points per "
+                     f"image ({db.structure[0].nbytes} B/entry)")
+    else:
+        lines.append("  registration structure: none (registration.enabled has no effect)")
     if len(db):
         lo, hi = db.xyz.min(axis=0), db.xyz.max(axis=0)
         lines.append(f"  extent x {lo[0]:.1f}..{hi[0]:.1f} m, y {lo[1]:.1f}..{hi[1]:.1f} m")

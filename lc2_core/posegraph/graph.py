@@ -68,6 +68,7 @@ __all__ = [
     "LoopGraph",
     "SolveResult",
     "align_4dof",
+    "anchor_noise",
     "build_geotag_graph",
     "candidates_to_loops",
     "chi2_threshold",
@@ -86,10 +87,22 @@ log = logging.getLogger(__name__)
 #: Rotation sigma (rad) of an unconstrained rotation (a geotag prior without heading).
 FREE_ROT_SIGMA = 100.0
 
-#: Without ``loop_use_altitude`` a loop's height sigma is this times ``loop_sigma``.
+#: Without ``loop_use_altitude`` a loop's height sigma is this times ``loop_sigma`` (weak,
+#: not free: a height left free makes iSAM2's online solution drift, measured in
+#: ``test_pg_online``; the anchor's tilt and height sigmas keep the altitude noise out).
 FREE_Z_SCALE = 10.0
 
 METHODS = ("information", "gnc", "pcm", "none")
+
+
+def anchor_noise(cfg: PoseGraphConfig) -> gtsam.noiseModel.Base:
+    """The weak prior on the first keyframe that fixes the gauge: loose in yaw and position
+    (the loops place the graph), tight in roll / pitch (gravity: the odom frame's z is up).
+    With a loose tilt, tight loops (``loop_sigma`` 3) let the geotags' 3 m altitude noise
+    pitch the whole graph (heights off by up to 11 m in the demo)."""
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array(
+        [cfg.anchor_tilt_sigma, cfg.anchor_tilt_sigma, cfg.anchor_rot_sigma]
+        + [cfg.anchor_sigma_m] * 3))
 
 
 def keyframe_key(i: int) -> int:
@@ -463,9 +476,7 @@ def build_geotag_graph(odom_poses: np.ndarray, loops: list[GeotagLoop], cfg: Pos
     keys = [keyframe_key(i) for i in range(n)]
     for k, p in zip(keys, init_poses, strict=True):
         values.insert(k, gtsam.Pose3(p))
-    anchor = gtsam.noiseModel.Diagonal.Sigmas(np.array([cfg.anchor_rot_sigma] * 3
-                                                       + [cfg.anchor_sigma_m] * 3))
-    odometry.add(gtsam.PriorFactorPose3(keys[0], gtsam.Pose3(init_poses[0]), anchor))
+    odometry.add(gtsam.PriorFactorPose3(keys[0], gtsam.Pose3(init_poses[0]), anchor_noise(cfg)))
     odo = odometry_noise(cfg)
     rel = se3_inverse(odom[:-1]) @ odom[1:]
     for i in range(n - 1):

@@ -56,6 +56,7 @@ from lc2_core.posegraph.graph import (
     GeotagLoop,
     LoopDecision,
     LoopEdge,
+    anchor_noise,
     build_geotag_graph,
     gate_candidates,
     geotag_key,
@@ -193,9 +194,8 @@ class OnlinePoseGraph:
         return k
 
     def _anchor_factor(self) -> gtsam.PriorFactorPose3:
-        sig = np.array([self.cfg.anchor_rot_sigma] * 3 + [self.cfg.anchor_sigma_m] * 3)
         return gtsam.PriorFactorPose3(keyframe_key(0), gtsam.Pose3(self._anchor),
-                                      gtsam.noiseModel.Diagonal.Sigmas(sig))
+                                      anchor_noise(self.cfg))
 
     # ------------------------------------------------------------------ loops
 

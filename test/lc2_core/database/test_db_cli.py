@@ -30,6 +30,7 @@ def test_db_cli_build_info_verify_append_query(tmp_path: Path, setup, capsys) ->
                  *margs, "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "built 10 images of day2" in out and "img/s" in out and "part day2: 10" in out
+    assert "with registration structure" in out and "up to 1500 points per image" in out
     assert main(["db", "build", "--data", str(ds), "--session", "day2", "--out", str(db),
                  *margs, "--no-progress"]) == 2  # exists, no --force
     assert "already exists" in capsys.readouterr().err

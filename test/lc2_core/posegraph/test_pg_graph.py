@@ -126,3 +126,19 @@ def test_point_loop_factor_is_the_world_frame_offset_with_the_geotag_variance() 
     # the rotation does not change the residual
     values.update(keyframe_key(0), gtsam.Pose3(gtsam.Rot3.Yaw(-2.0), pose.translation()))
     np.testing.assert_allclose(factor.whitenedError(values), expected, atol=1e-9)
+
+
+def test_loops_without_altitude_leave_the_height_to_the_odometry() -> None:
+    """Geotag altitude is the noisiest coordinate (GNSS: 3 m): with tight horizontal loops
+    (loop_sigma 3 m) the keyframes' heights must still follow the (flat) odometry."""
+    from lc2_core.geometry import yaw_matrix
+
+    rng = np.random.default_rng(0)
+    odom = np.stack([yaw_matrix(0.0, (float(i), 0.0, 0.0)) for i in range(200)])
+    loops = [GeotagLoop(i, i, np.array([i + rng.normal(0, 1), rng.normal(0, 1),
+                                        rng.normal(0, 3)])) for i in range(0, 200, 5)]
+    cfg = PoseGraphConfig(loop_sigma=3.0, odom_rot_sigma=0.005)
+    res = solve(build_geotag_graph(odom, loops, cfg), cfg, "none")
+    # without the anchor's tilt sigma the whole drive pitched: 2.2 m of height over 200 m;
+    # now only the odometry's loose height (0.1 m per step) lets the loops bend it a little
+    assert np.ptp(res.poses[:, 2, 3]) < 0.5
