@@ -205,8 +205,10 @@ def register_candidates(ds: Any, session: str, db_session: str,
 
     The query scan is the session's scan of the candidate's keyframe (index, else nearest
     stamp), the image the database session's disparity ``db_index`` with the dataset's
-    camera intrinsics and mounting rotation. Candidates whose registration fails a check
-    (or whose geotag has no heading) keep their geotag.
+    camera intrinsics and mounting rotation. The new target is that image's geotag (from
+    the database session, not the candidate's own x, y, z, so a file of already registered
+    candidates is not moved twice) plus the measured offset; candidates whose registration
+    fails a check (or whose geotag has no heading) get the geotag itself.
 
     Args:
         ds: the dataset.
@@ -228,6 +230,7 @@ def register_candidates(ds: Any, session: str, db_session: str,
     s, db = ds.session(session), ds.session(db_session)
     loops = candidates_to_loops(candidates, np.asarray(s.scan_stamps), stamp_tolerance_s)
     K, rot = ds.camera.K, ds.camera.T_lidar_camera[:3, :3]
+    tags = db.geotags
     out: list[LoopCandidate] = []
     regs: list[Registration] = []
     for c, lp in tqdm(list(zip(candidates, loops, strict=True)), desc="register loops",
@@ -235,7 +238,7 @@ def register_candidates(ds: Any, session: str, db_session: str,
         pts, _ = s.scan_points(lp.keyframe)
         reg = register_loop(np.asarray(db.disparity[c.db_index], dtype=np.float32), K,
                             np.asarray(pts), yaw_priors_rad, cfg, rot)
-        x, y, z = registered_target(c.xyz, c.yaw, reg)
+        x, y, z = registered_target(tags.xyz[c.db_index], float(tags.yaw[c.db_index]), reg)
         out.append(dataclasses.replace(c, x=float(x), y=float(y), z=float(z)))
         regs.append(reg)
     return out, regs

@@ -68,6 +68,13 @@ def test_eval_loops_with_registration(town: Path, tmp_path: Path,
     before = _across_errors(town, tmp_path / "plain" / "candidates.csv")
     after = _across_errors(town, tmp_path / "reg" / "candidates.csv")
     assert np.median(after) < 0.6 * np.median(before)
+    # registering a file of registered candidates gives the same targets (not moved twice)
+    assert main([*args[:4], "--candidates", str(tmp_path / "reg" / "candidates.csv"),
+                 "--register", "--json", str(tmp_path / "again.json"), "--out",
+                 str(tmp_path / "again")]) == 0
+    np.testing.assert_allclose(
+        [c.xyz for c in read_candidates(tmp_path / "again" / "candidates.csv")],
+        [c.xyz for c in read_candidates(tmp_path / "reg" / "candidates.csv")], atol=1e-3)
     # no false loops here: every method keeps them all either way
     for doc in (plain, reg):
         assert doc["methods"]["pcm"]["precision"] == 1.0
