@@ -97,27 +97,42 @@ def tiny_model_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return save_model(model, tmp_path_factory.mktemp("model") / "lc2-tiny")
 
 
-@pytest.fixture(scope="session")
-def tiny_database(tiny_model_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A 40-entry database from the tiny model's disparity encoder, geotags on a line."""
+def _tiny_database(model_dir: Path, path: Path, n: int, *, seed: int = 0,
+                   spacing_m: float = 2.0, y_m: float = 1.0,
+                   structure: np.ndarray | None = None) -> Path:
+    """``n`` entries of random disparity through the tiny model's disparity encoder,
+    geotags every ``spacing_m`` along x at y = ``y_m``, heading 0 (optionally with
+    registration structure)."""
     from lc2_core.config import ModelConfig
     from lc2_core.database import EncoderInfo, PartData, create_database
     from lc2_core.model import load_model
 
-    model = load_model(tiny_model_dir, ModelConfig(inference="eager"))
-    rng = np.random.default_rng(0)
-    disp = rng.uniform(0.05, 1.0, (40, 48, 64)).astype(np.float32)
+    model = load_model(model_dir, ModelConfig(inference="eager"))
+    rng = np.random.default_rng(seed)
+    disp = rng.uniform(0.05, 1.0, (n, 48, 64)).astype(np.float32)
     desc = model.disparity_encoder.encode(np.stack([model.prepare_disparity(d) for d in disp]))
-    geo = np.full((40, 8), np.nan)
-    geo[:, 0] = np.arange(40.0)
-    geo[:, 4] = np.arange(40.0) * 2.0
-    geo[:, 5] = 1.0
+    geo = np.full((n, 8), np.nan)
+    geo[:, 0] = np.arange(float(n))
+    geo[:, 4] = np.arange(float(n)) * spacing_m
+    geo[:, 5] = y_m
     geo[:, 6] = 0.0
     geo[:, 7] = 0.0
-    part = PartData("day", "test", desc.astype(np.float32), geo, [f"img{i}" for i in range(40)])
-    path = tmp_path_factory.mktemp("db") / "db"
+    part = PartData("day", "test", desc.astype(np.float32), geo, [f"img{i}" for i in range(n)],
+                    structure, None if structure is None else {"camera_height_m": 1.7})
     create_database(path, part, EncoderInfo.of(model, "disparity"), None)
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_database(tiny_model_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 40-entry database from the tiny model's disparity encoder, geotags on a line."""
+    return _tiny_database(tiny_model_dir, tmp_path_factory.mktemp("db") / "db", 40)
+
+
+@pytest.fixture(scope="session")
+def tiny_database_builder() -> Callable[..., Path]:
+    """The :func:`_tiny_database` builder (test modules cannot import the conftest)."""
+    return _tiny_database
 
 
 @pytest.fixture

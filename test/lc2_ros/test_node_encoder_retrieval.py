@@ -256,25 +256,14 @@ def _street_scan_image(across: float) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def street_database(tiny_model_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def street_database(tiny_model_dir: Path, tiny_database_builder: Any,
+                    tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 10-entry database whose images all store the street's structure points."""
-    from lc2_core.database import EncoderInfo, PartData, create_database
-    from lc2_core.model import load_model
-
-    model = load_model(tiny_model_dir, ModelConfig(inference="eager"))
-    rng = np.random.default_rng(1)
-    disp = rng.uniform(0.05, 1.0, (10, 48, 64)).astype(np.float32)
-    desc = model.disparity_encoder.encode(np.stack([model.prepare_disparity(d) for d in disp]))
-    geo = np.zeros((10, 8))
-    geo[:, 4] = np.arange(10.0) * 5.0
     st = np.full((10, 1500, 2), np.nan, np.float16)
     w = _walls()
     st[:, :len(w)] = w
-    part = PartData("day", "test", desc.astype(np.float32), geo, [f"img{i}" for i in range(10)],
-                    st, {"camera_height_m": 1.7})
-    path = tmp_path_factory.mktemp("street") / "db"
-    create_database(path, part, EncoderInfo.of(model, "disparity"), None)
-    return path
+    return tiny_database_builder(tiny_model_dir, tmp_path_factory.mktemp("street") / "db", 10,
+                                 seed=1, spacing_m=5.0, y_m=0.0, structure=st)
 
 
 def test_retrieval_node_registers_loops(ros: Any, tiny_model_dir: Path,
