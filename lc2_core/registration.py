@@ -254,11 +254,14 @@ def register_structure(image_pts: np.ndarray, scan_pts: np.ndarray,
     trunc = np.float32(cfg.truncation_m)
     span = max(cfg.along_search_m, cfg.across_search_m)
     ns = math.ceil(span / res)
-    pad = ns + math.ceil(2 * ext / res)
-    smap = cv2.copyMakeBorder(np.minimum(dist, trunc).astype(np.float32), pad, pad, pad, pad,
-                              cv2.BORDER_CONSTANT, value=float(trunc))
     if len(pts) > cfg.max_points:
         pts = pts[np.random.default_rng(0).choice(len(pts), cfg.max_points, replace=False)]
+    # the map is padded (at the truncation cost) so that every rotated, shifted image point
+    # falls inside it: by the search span plus how far the points reach beyond the scan's
+    reach = float(np.sqrt((pts ** 2).sum(axis=1)).max())
+    pad = ns + math.ceil(max(0.0, reach - ext) / res) + 2
+    smap = cv2.copyMakeBorder(np.minimum(dist, trunc).astype(np.float32), pad, pad, pad, pad,
+                              cv2.BORDER_CONSTANT, value=float(trunc))
     k = np.arange(-ns, ns + 1) * res
     tx, ty = np.meshgrid(k, k)  # [row = y shift, col = x shift]
     best = (math.inf, math.nan, math.nan, math.nan)
