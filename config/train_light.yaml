@@ -1,14 +1,16 @@
 # Training recipe of the shipped light model (lc2_core/models/lc2-light/), on a training
-# town of another seed than the default benchmark (see the README's model section):
-#   lc2 sim --out out/train_town_s1 --seed 1 --sessions day1,day2,day3,night,night2 --no-bags --no-png
-#   lc2 train --config config/train_light.yaml --data out/train_town_s1 --out out/lc2-light
+# town of another seed than the default benchmark (0) and the validation town (2) (see the
+# README's model section):
+#   lc2 sim --out out/train_town_big --seed 3 --blocks 7 --length 2000 --sessions day1,day2,day3,night,night2 --no-bags --no-png
+#   lc2 train --config config/train_light.yaml --data out/train_town_big --out out/lc2-light
 # pooling 'gem' stops after phase 1 (GeM + psi-contrastive): in the runs we could afford on
 # 2 shared cores, phase 2 (NetVLAD + triplets; pooling: netvlad) lowered the cross-modal
-# recall. Phase 1 runs 32 epochs with a per-step cosine decay of the learning rate to 5 %
+# recall. Phase 1 runs 64 epochs with a per-step cosine decay of the learning rate to 5 %
 # (phase1_lr_final): the constant 1e-3 of the first recipe plateaued after 4 epochs and
-# drifted (16 constant epochs were worse than 8); with the decay 8 < 12 < 16 < 32 epochs,
-# also on a validation town of a third seed (README). Keys not given here keep their defaults
-# (config/lc2.yaml, model and train).
+# drifted (16 constant epochs were worse than 8); with the decay 8 < 12 < 16 < 32 epochs on
+# the first, 1005-place training town (64 were worse there); on this 2007-place town 64
+# epochs beat 32 on the benchmark and the validation town (README). Keys not given here
+# keep their defaults (config/lc2.yaml, model and train).
 model:
   variant: light
   input_height: 32
@@ -19,7 +21,7 @@ model:
 train:
   seed: 0
   threads: 2
-  phase1_epochs: 32
+  phase1_epochs: 64
   phase1_places: 16
   phase1_lr: 0.001
   phase1_lr_final: 0.05
