@@ -130,16 +130,14 @@ def cached_database(cfg: Config, dataset: Path, session: str, cache_dir: str | P
     from lc2_core.database.build import build_database
     from lc2_core.database.sources import DatasetSource
     from lc2_core.model import default_model_path, load_model, read_model_config
+    from lc2_core.registration import STRUCTURE_KEYS
 
     model_dir = Path(cfg.model.weights) if cfg.model.weights else default_model_path()
     meta = read_model_config(model_dir)
     key = cache_key({"dataset": dataset.name, "session": session,
                      "weights": meta.get("weights_sha256"),
                      "database": dataclasses.asdict(cfg.database) | {"path": ""},
-                     # what the stored registration structure depends on
-                     "structure": {k: getattr(cfg.registration, k) for k in (
-                         "camera_height_m", "min_height_m", "max_height_m", "max_depth_m",
-                         "max_calibration_residual", "max_points")},
+                     "structure": {k: getattr(cfg.registration, k) for k in STRUCTURE_KEYS},
                      "code": code_version(_DB_CODE)})
     path = Path(cache_dir) / f"db-{session}-{key}"
     if (path / "manifest.json").is_file():

@@ -356,21 +356,20 @@ class RetrievalStage:
         from lc2_core.registration import register_scan, registered_target
 
         cfg = self._cfg
+        out = list(candidates)
+        regs: list[Registration | None] = [None] * len(out)
+        todo = [i for i, c in enumerate(out) if c.rank < cfg.pose_graph.loop_top_k]
+        if not self.registers or not todo:
+            return out, regs
         pts = unproject(range_image, self._lidar)
         priors = [math.radians(a) for a in crop_offsets_deg(cfg.retrieval.query_crops)]
-        out: list[Candidate] = []
-        regs: list[Registration | None] = []
-        for c in candidates:
-            img = self.db.structure_points(c.db_index) if self.registers else None
-            if img is None or c.rank >= cfg.pose_graph.loop_top_k:
-                out.append(c)
-                regs.append(None)
-                continue
-            reg = register_scan(img, pts, priors, cfg.registration)
+        for i in todo:
+            c = out[i]
+            reg = register_scan(self.db.structure_points(c.db_index), pts, priors,
+                                cfg.registration)
             xyz = registered_target(np.asarray(c.xyz), c.yaw, reg)
-            out.append(dataclasses.replace(c, xyz=(float(xyz[0]), float(xyz[1]),
-                                                   float(xyz[2]))))
-            regs.append(reg)
+            out[i] = dataclasses.replace(c, xyz=(float(xyz[0]), float(xyz[1]), float(xyz[2])))
+            regs[i] = reg
         return out, regs
 
     def query(self, descriptor: np.ndarray) -> list[Candidate]:

@@ -37,6 +37,7 @@ from lc2_core.config import RegistrationConfig
 from lc2_core.errors import RegistrationError
 
 __all__ = [
+    "STRUCTURE_KEYS",
     "DepthCalibration",
     "Registration",
     "calibrate_disparity",
@@ -48,6 +49,20 @@ __all__ = [
     "scan_structure",
     "stored_structure",
 ]
+
+
+#: The ``registration`` settings an image's stored structure points depend on (recorded in
+#: a database's manifest; part of the demo's database cache key).
+STRUCTURE_KEYS = ("camera_height_m", "min_height_m", "max_height_m", "max_depth_m",
+                  "max_calibration_residual", "max_points")
+
+
+def _subsample(pts: np.ndarray, max_points: int) -> np.ndarray:
+    """At most ``max_points`` of ``pts``, a seeded choice: the search and the database's
+    stored structure take the same subsample of the same points."""
+    if len(pts) <= max_points:
+        return pts
+    return pts[np.random.default_rng(0).choice(len(pts), max_points, replace=False)]
 
 
 @dataclass(frozen=True)
@@ -254,8 +269,7 @@ def register_structure(image_pts: np.ndarray, scan_pts: np.ndarray,
     trunc = np.float32(cfg.truncation_m)
     span = max(cfg.along_search_m, cfg.across_search_m)
     ns = math.ceil(span / res)
-    if len(pts) > cfg.max_points:
-        pts = pts[np.random.default_rng(0).choice(len(pts), cfg.max_points, replace=False)]
+    pts = _subsample(pts, cfg.max_points)
     # the map is padded (at the truncation cost) so that every rotated, shifted image point
     # falls inside it: by the search span plus how far the points reach beyond the scan's
     reach = float(np.sqrt((pts ** 2).sum(axis=1)).max())
@@ -368,9 +382,7 @@ def stored_structure(disparity: np.ndarray, K: np.ndarray, cfg: RegistrationConf
     cal = calibrate_disparity(disparity, K, cfg.camera_height_m)
     if cal is None or cal.residual > cfg.max_calibration_residual:
         return out
-    pts = image_structure(disparity, K, cal, cfg, R_body_optical)
-    if len(pts) > cfg.max_points:
-        pts = pts[np.random.default_rng(0).choice(len(pts), cfg.max_points, replace=False)]
+    pts = _subsample(image_structure(disparity, K, cal, cfg, R_body_optical), cfg.max_points)
     out[:len(pts)] = pts
     return out
 

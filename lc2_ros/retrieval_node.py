@@ -163,7 +163,6 @@ class RetrievalNode(Lc2Node):
                 _, stamp, desc = self._waiting.popitem(last=False)[1]
                 self._answer(stamp, desc, None)
 
-
     def _on_range(self, msg: Image) -> None:
         if msg.encoding != "32FC1":
             raise InputDropped("wrong_encoding", f"range image must be 32FC1, got "

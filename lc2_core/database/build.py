@@ -92,10 +92,9 @@ def structure_params(source: ImageSource, cfg: Config) -> dict[str, Any] | None:
     cam = getattr(source, "camera", None)
     if cam is None:
         return None
-    r = cfg.registration
-    return {"camera_height_m": r.camera_height_m, "min_height_m": r.min_height_m,
-            "max_height_m": r.max_height_m, "max_depth_m": r.max_depth_m,
-            "max_calibration_residual": r.max_calibration_residual, "points": r.max_points,
+    from lc2_core.registration import STRUCTURE_KEYS
+
+    return {**{k: getattr(cfg.registration, k) for k in STRUCTURE_KEYS},
             "K": np.asarray(cam.K, dtype=np.float64).tolist(),
             "R_body_optical": np.asarray(cam.T_lidar_camera, dtype=np.float64)[:3, :3].tolist()}
 

@@ -89,7 +89,8 @@ FREE_ROT_SIGMA = 100.0
 
 #: Without ``loop_use_altitude`` a loop's height sigma is this times ``loop_sigma`` (weak,
 #: not free: a height left free makes iSAM2's online solution drift, measured in
-#: ``test_pg_online``; the anchor's tilt and height sigmas keep the altitude noise out).
+#: ``test_pg_online``; the anchor's tilt sigma keeps the altitude noise from pitching the
+#: graph, see :func:`anchor_noise`).
 FREE_Z_SCALE = 10.0
 
 METHODS = ("information", "gnc", "pcm", "none")
