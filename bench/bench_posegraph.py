@@ -9,9 +9,10 @@ information solve (LM, marginals, rejection rounds) runs on the first 1k and 5k 
 and, warm-started from the online estimate, on all 10k.
 
 ``garage``: the real ``parking-garage.g2o`` (``../shared/data/real``, when present) with
-30 % random false loop edges injected, rejected by PCM (the pairwise-consistency method;
-the information method's marginals do not scale to the near-dense graph the random edges
-make).
+30 % random false loop edges injected, rejected by PCM (the pairwise-consistency method)
+in ``run``. ``garage("information", kernel="cauchy")`` runs the information method on it
+(minutes: the random edges make the graph nearly dense, so its marginals come from one
+dense inverse per round).
 """
 
 from __future__ import annotations
@@ -79,13 +80,19 @@ def _stats(ms: np.ndarray) -> dict[str, float]:
             "max_ms": float(ms.max())}
 
 
-def garage(method: str = "pcm", false_ratio: float = 0.3) -> dict[str, Any]:
-    """Precision / recall of ``method`` on the full garage graph with injected false loops."""
-    cfg = PoseGraphConfig()
+def garage(method: str = "pcm", false_ratio: float = 0.3, kernel: str = "huber"
+           ) -> dict[str, Any]:
+    """Precision / recall of ``method`` on the full garage graph with injected false loops.
+
+    ``kernel`` is ``pose_graph.loop_kernel``, the robust kernel of the information method's
+    optimisation rounds.
+    """
+    cfg = PoseGraphConfig(loop_kernel=kernel)
     noisy, truth = inject_false_loops(read_g2o(GARAGE, cfg), false_ratio, seed=0)
     t0 = time.perf_counter()
     acc = solve(noisy, cfg, method).accepted
-    return {"method": method, "vertices": len(noisy.keyframe_keys), "loops": len(noisy.loops),
+    return {"method": method, "kernel": kernel, "vertices": len(noisy.keyframe_keys),
+            "loops": len(noisy.loops),
             "false": int((~truth).sum()), "accepted": int(acc.sum()),
             "precision": float((acc & truth).sum() / max(1, acc.sum())),
             "recall": float((acc & truth).sum() / truth.sum()),

@@ -51,6 +51,7 @@ from typing import Literal
 
 import gtsam
 import numpy as np
+import scipy.linalg
 from scipy.stats import chi2
 
 from lc2_core.config import PoseGraphConfig
@@ -550,14 +551,68 @@ def _residuals(lg: LoopGraph, values: gtsam.Values) -> tuple[np.ndarray, np.ndar
     return res, c2
 
 
-def _joint_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
-                     ) -> Callable[[list[int]], np.ndarray]:
+#: Largest tangent dimension for which the joint marginals may come from one dense inverse
+#: of the information matrix (12000: 1.1 GB per dense matrix).
+DENSE_MAX_DIM = 12000
+
+
+def _root_dim(lin: gtsam.GaussianFactorGraph) -> int:
+    """Frontal dimension of the largest root clique of ``lin``'s Bayes tree."""
+    return max(root.conditional().R().shape[0] for root in lin.eliminateMultifrontal().roots())
+
+
+def _dense_marginals(lin: gtsam.GaussianFactorGraph
+                     ) -> Callable[[list[int]], np.ndarray] | None:
+    """``keys -> joint marginal covariance`` from the inverse of the dense information.
+
+    A joint marginal from the Bayes tree costs about the cube of the root clique's dimension
+    ``r``; one dense inverse costs about ``n^3 / 3`` for tangent dimension ``n``. A graph
+    with many long-range loops (random false loops in a g2o graph) fills in so far that
+    ``L * r^3`` for ``L`` queries exceeds ``n^3``: on the garage graph with 30 % false loops
+    (n = 9966, r = 3396) one Bayes-tree joint marginal took 16 s, the whole inverse 13 s.
+    None where the information is not positive definite (the caller falls back to GTSAM).
+    """
+    grad = lin.gradientAtZero()
+    keys = sorted(lin.keyVector())
+    dims = [grad.at(k).size for k in keys]
+    ordering = gtsam.Ordering()
+    for k in keys:
+        ordering.push_back(k)
+    hessian, _ = lin.hessian(ordering)
+    try:
+        factor, _ = scipy.linalg.cho_factor(hessian, lower=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        return None
+    cov, info = scipy.linalg.lapack.dpotri(factor, lower=True, overwrite_c=True)
+    if info != 0:
+        return None
+    offsets = dict(zip(keys, np.cumsum([0, *dims[:-1]]).tolist(), strict=True))
+    size = dict(zip(keys, dims, strict=True))
+
+    def from_dense(query: list[int]) -> np.ndarray:
+        idx = np.concatenate([np.arange(offsets[k], offsets[k] + size[k]) for k in query])
+        # dpotri fills the lower triangle only.
+        return cov[np.maximum.outer(idx, idx), np.minimum.outer(idx, idx)]
+    return from_dense
+
+
+def _joint_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                     n_queries: int = 1) -> Callable[[list[int]], np.ndarray]:
     """``keys -> joint marginal covariance`` (blocks in ``keys`` order) at ``values``.
 
-    GTSAM's Marginals (Cholesky) first; a graph with a very wide range of uncertainty (long
+    For ``n_queries`` loops on a graph so filled-in that the Bayes tree's joint marginals
+    cost more than a dense inverse, the dense inverse (:func:`_dense_marginals`); else
+    GTSAM's Marginals (Cholesky). A graph with a very wide range of uncertainty (long
     stretches without loops) makes Cholesky report an indeterminate system, and then the
     marginals come from iSAM2 with QR factorisation, which copes.
     """
+    n = values.dim()
+    if n <= DENSE_MAX_DIM:
+        lin = graph.linearize(values)
+        if n_queries * _root_dim(lin) ** 3 > n ** 3:
+            dense = _dense_marginals(lin)
+            if dense is not None:
+                return dense
     try:
         marginals = gtsam.Marginals(graph, values)
     except RuntimeError:
@@ -586,7 +641,7 @@ def _studentized(lg: LoopGraph, values: gtsam.Values, graph: gtsam.NonlinearFact
     without the loop is ``M0 = M (I - w M)^-1``; the residual ``e`` at the solution relates
     to the innovation by ``nu = (I + w M0) e``, and ``d2 = nu^T (I + M0)^-1 nu``.
     """
-    joint = _joint_marginals(graph, values)
+    joint = _joint_marginals(graph, values, len(lg.loops))
     est = None
     if kernel == "huber":
         est = gtsam.noiseModel.mEstimator.Huber.Create(width)

@@ -54,3 +54,29 @@ def test_bad_g2o(tmp_path):
     p.write_text("VERTEX_SE3:QUAT 0 0 0 x\n")
     with pytest.raises(PoseGraphError, match="bad VERTEX"):
         read_g2o(p)
+
+
+def test_dense_marginals_match_gtsam(garage):
+    """The dense-inverse joint marginals equal GTSAM's, and a filled-in graph selects them."""
+    import gtsam
+
+    from lc2_core.posegraph import graph as pg
+
+    noisy, _ = inject_false_loops(read_g2o(garage, max_vertices=250), 0.8, seed=1,
+                                  min_separation=20)
+    g = noisy.graph_with(np.ones(len(noisy.loops), dtype=bool))
+    values = pg.optimize(g, noisy.initial, 20)
+    lin = g.linearize(values)
+    dense = pg._dense_marginals(lin)
+    assert dense is not None
+    ref = gtsam.Marginals(g, values)
+    for e in noisy.loops[:5]:
+        keys = [e.key_b, e.key_a]
+        jm = ref.jointMarginalCovariance(gtsam.KeyVector(keys))
+        want = np.block([[jm.at(k1, k2) for k2 in keys] for k1 in keys])
+        np.testing.assert_allclose(dense(keys), want, rtol=1e-6, atol=1e-12)
+    # 80 % false loops fill the graph in: the root clique holds most of the tangent space,
+    # so querying every loop costs more through the Bayes tree than one dense inverse.
+    assert len(noisy.loops) * pg._root_dim(lin) ** 3 > values.dim() ** 3
+    assert pg._joint_marginals(g, values, 1).__name__ == "from_marginals"
+    assert pg._joint_marginals(g, values, len(noisy.loops)).__name__ == "from_dense"
