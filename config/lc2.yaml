@@ -102,6 +102,7 @@
       diagnostics_period_s: 1.0  # Period of /diagnostics status. [> 0.0]
       points_sensor_qos: true  # Subscribe to points with the sensor-data profile (best effort, matches any publisher); false = reliable.
       odom_sensor_qos: false  # Subscribe to odom best effort (for a best-effort odometry publisher); false = reliability of nodes.reliable.
+      odom_qos_depth: 1000  # History depth of the odom subscriptions. Odometry is small and frequent (50-100 Hz on robots) and every sample counts (keyframes, corrected odometry): with qos_depth a solve that holds the node for a second loses samples. [>= 1, <= 100000]
       max_points: 2000000  # Clouds with more points are dropped before decoding. [>= 1]
       pending_scans: 20  # Scans held while waiting for the odometry at their stamp. [>= 1, <= 1000]
       pending_candidates: 20  # Loop-candidate messages held while waiting for the odometry at their stamp. [>= 1, <= 10000]

@@ -275,6 +275,11 @@ class NodesConfig:
                                  "effort, matches any publisher); false = reliable.")
     odom_sensor_qos: bool = _p(False, "Subscribe to odom best effort (for a best-effort "
                                "odometry publisher); false = reliability of nodes.reliable.")
+    odom_qos_depth: int = _p(1000, "History depth of the odom subscriptions. Odometry is "
+                             "small and frequent (50-100 Hz on robots) and every sample "
+                             "counts (keyframes, corrected odometry): with qos_depth a solve "
+                             "that holds the node for a second loses samples.",
+                             ge=1, le=100000)
     max_points: int = _p(2000000, "Clouds with more points are dropped before decoding.",
                          ge=1)
     pending_scans: int = _p(20, "Scans held while waiting for the odometry at their stamp.",

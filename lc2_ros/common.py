@@ -70,11 +70,13 @@ def points_qos(nodes: NodesConfig) -> QoSProfile:
 
 
 def odom_qos(nodes: NodesConfig) -> QoSProfile:
-    """The odom subscription: best effort with ``odom_sensor_qos``, else ``stream_qos``."""
-    if nodes.odom_sensor_qos:
-        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=nodes.qos_depth,
-                          reliability=ReliabilityPolicy.BEST_EFFORT)
-    return stream_qos(nodes)
+    """The odom subscription: keep-last ``odom_qos_depth``, best effort with
+    ``odom_sensor_qos``, else the reliability of ``nodes.reliable``."""
+    reliable = nodes.reliable and not nodes.odom_sensor_qos
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=nodes.odom_qos_depth,
+                      reliability=(ReliabilityPolicy.RELIABLE if reliable
+                                   else ReliabilityPolicy.BEST_EFFORT),
+                      durability=DurabilityPolicy.VOLATILE)
 
 
 class InputDropped(Lc2Error):

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
@@ -195,3 +198,20 @@ def test_corrupt_graph_file_is_one_clear_error(rclpy_context: Any, tmp_path: Pat
     with pytest.raises(GraphStateError, match=str(path)):
         PoseGraphNode(context=rclpy_context,
                       parameter_overrides=[Parameter("nodes.graph_path", value=str(path))])
+
+
+@pytest.mark.parametrize(("depth", "all_kept"), [(1000, True), (10, False)])
+def test_odometry_burst_while_the_node_is_busy(ros: Any, depth: int, all_kept: bool) -> None:
+    """200 odometry samples published while the node does not spin (as during a long
+    solve): the default odom history keeps them all; a depth of 10 would lose most."""
+    node = _start(ros, **{"nodes.odom_qos_depth": depth})
+    od_pub = ros.publisher(Odometry, "odom", qos=QoSProfile(depth=500))
+    _, od = _trajectories(200)
+    for i, pose in enumerate(od):
+        od_pub.publish(matrix_to_odometry(pose, make_header(T0 + i * S // 10, "odom"),
+                                          "base_link"))
+    time.sleep(0.5)  # delivered into the reader's history, nothing taken yet
+    ros.spin_until(lambda: node.diag.snapshot()["inputs"].get("odom", 0) >= len(od), 5.0)
+    ros.spin_for(0.3)
+    got = node.diag.snapshot()["inputs"].get("odom", 0)
+    assert got == len(od) if all_kept else got < len(od) // 2
