@@ -580,7 +580,8 @@ def _dense_marginals(lin: gtsam.GaussianFactorGraph
         ordering.push_back(k)
     hessian, _ = lin.hessian(ordering)
     try:
-        factor, _ = scipy.linalg.cho_factor(hessian, lower=True, check_finite=False)
+        factor, _ = scipy.linalg.cho_factor(hessian, lower=True, overwrite_a=True,
+                                            check_finite=False)
     except np.linalg.LinAlgError:
         return None
     cov, info = scipy.linalg.lapack.dpotri(factor, lower=True, overwrite_c=True)
