@@ -1,4 +1,4 @@
-"""``lc2 eval``: evaluation sub-commands (``recall``; others register in EVAL_COMMANDS).
+"""``lc2 eval``: evaluation sub-commands (``recall``, ``loops``, ``g2o``; see EVAL_COMMANDS).
 
 A sub-command is a ``"module:function"`` entry in :data:`EVAL_COMMANDS`; the function is
 called as ``function(sub, name)`` with the ``lc2 eval`` subparsers and must add its parser
@@ -17,6 +17,7 @@ __all__ = ["EVAL_COMMANDS", "add_parser", "add_recall_parser", "run_recall"]
 EVAL_COMMANDS: dict[str, str] = {
     "recall": "lc2_core.cli.eval_cmd:add_recall_parser",
     "loops": "lc2_core.cli.eval_loops:add_loops_parser",
+    "g2o": "lc2_core.cli.eval_g2o:add_g2o_parser",
 }
 
 
