@@ -45,11 +45,10 @@ class G2oEvaluation:
         methods: dict[str, Any] = {}
         for name, res in self.results.items():
             acc = res.accepted
-            tp = int((acc & truth).sum())
+            n_acc, tp = int(acc.sum()), int((acc & truth).sum())
             methods[name] = {
-                "n_accepted": int(acc.sum()),
-                "precision": (tp / int(acc.sum()) if acc.any() else None)
-                if self.truth is not None else None,
+                "n_accepted": n_acc,
+                "precision": tp / n_acc if self.truth is not None and n_acc else None,
                 "recall": tp / int(truth.sum()) if truth.any() else None,
                 "rounds": res.rounds, "seconds": res.seconds}
         return {"vertices": len(self.graph.keyframe_keys), "loops": len(self.graph.loops),
