@@ -22,6 +22,7 @@ import traceback
 from collections.abc import Callable, Sequence
 from typing import Any, ClassVar
 
+import numpy as np
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -37,13 +38,14 @@ from rclpy.qos import (
 )
 
 from lc2_core.config import Config, NodesConfig, config_from_dict, flatten, unflatten
-from lc2_core.errors import Lc2Error
+from lc2_core.errors import Lc2Error, MessageError
+from lc2_ros.conversions import image_to_array
 from lc2_ros.diagnostics import NodeDiagnostics
 from lc2_ros.middleware import use_shipped_profile
 from lc2_ros.params import config_keys, declare_config
 
-__all__ = ["InputDropped", "Lc2Node", "odom_qos", "points_qos", "reliable_qos", "run_node",
-           "stream_qos"]
+__all__ = ["InputDropped", "Lc2Node", "float_image", "odom_qos", "points_qos", "reliable_qos",
+           "run_node", "stream_qos"]
 
 
 def stream_qos(nodes: NodesConfig) -> QoSProfile:
@@ -85,6 +87,32 @@ class InputDropped(Lc2Error):
     def __init__(self, reason: str, message: str) -> None:
         super().__init__(message)
         self.reason = reason
+
+
+def float_image(msg: Any, shape: tuple[int, int] | None = None, min_side: int = 0
+                ) -> np.ndarray:
+    """A ``32FC1`` sensor_msgs/Image as a float32 (H, W) array, or the drop of ``msg``.
+
+    Args:
+        msg: the image message.
+        shape: the required (H, W), None for any.
+        min_side: the smallest height and width accepted.
+
+    Raises:
+        InputDropped: ``wrong_encoding``, ``wrong_image_size`` or ``malformed_image``.
+    """
+    if msg.encoding != "32FC1":
+        raise InputDropped("wrong_encoding", f"expected a 32FC1 image, got {msg.encoding!r}")
+    if shape is not None and (msg.height, msg.width) != shape:
+        raise InputDropped("wrong_image_size", f"range image is {msg.height} x {msg.width}, "
+                           f"expected {shape[0]} x {shape[1]} (sensor / projection)")
+    if msg.height < min_side or msg.width < min_side:
+        raise InputDropped("wrong_image_size", f"image of {msg.height} x {msg.width} is "
+                           "too small")
+    try:
+        return image_to_array(msg)
+    except MessageError as exc:
+        raise InputDropped("malformed_image", str(exc)) from None
 
 
 class Lc2Node(Node):

@@ -26,11 +26,10 @@ from typing import Any
 import numpy as np
 from sensor_msgs.msg import Image
 
-from lc2_core.errors import MessageError
 from lc2_core.pipeline import EncoderStage
 from lc2_core.sensors import lidar_from_config
-from lc2_ros.common import InputDropped, Lc2Node, run_node, stream_qos
-from lc2_ros.conversions import array_to_image, image_to_array
+from lc2_ros.common import Lc2Node, float_image, run_node, stream_qos
+from lc2_ros.conversions import array_to_image
 
 __all__ = ["EncoderNode", "main"]
 
@@ -60,27 +59,12 @@ class EncoderNode(Lc2Node):
         self.get_logger().info(f"encoder {enc.name} ({enc.variant}/{enc.pooling}, D={enc.dim}, "
                                f"inference {enc.inference}, device {enc.device})")
 
-    def _image(self, msg: Image, shape: tuple[int, int] | None) -> np.ndarray:
-        if msg.encoding != "32FC1":
-            raise InputDropped("wrong_encoding", f"expected a 32FC1 image, got "
-                               f"{msg.encoding!r}")
-        if shape is not None and (msg.height, msg.width) != shape:
-            raise InputDropped("wrong_image_size", f"range image is {msg.height} x {msg.width}, "
-                               f"expected {shape[0]} x {shape[1]} (sensor / projection)")
-        if msg.height < 8 or msg.width < 8:
-            raise InputDropped("wrong_image_size", f"image of {msg.height} x {msg.width} is "
-                               "too small")
-        try:
-            return image_to_array(msg)
-        except MessageError as exc:
-            raise InputDropped("malformed_image", str(exc)) from None
-
     def _on_range(self, msg: Image) -> None:
-        desc = self.stage.encode_range(self._image(msg, self.shape))
+        desc = self.stage.encode_range(float_image(msg, self.shape, min_side=8))
         self._publish(desc, msg)
 
     def _on_disparity(self, msg: Image) -> None:
-        desc = self.stage.encode_disparity(self._image(msg, None))
+        desc = self.stage.encode_disparity(float_image(msg, None, min_side=8))
         self._publish(desc, msg)
 
     def _publish(self, desc: np.ndarray, src: Image) -> None:

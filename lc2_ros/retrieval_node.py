@@ -54,7 +54,7 @@ from lc2_core.errors import MessageError
 from lc2_core.msgs import stamp_to_ns
 from lc2_core.pipeline import RetrievalStage
 from lc2_core.registration import Registration
-from lc2_ros.common import InputDropped, Lc2Node, run_node, stream_qos
+from lc2_ros.common import InputDropped, Lc2Node, float_image, run_node, stream_qos
 from lc2_ros.conversions import array_to_cloud, image_to_array, make_header
 
 __all__ = ["CANDIDATE_DTYPE", "RetrievalNode", "candidates_to_table", "main"]
@@ -164,13 +164,7 @@ class RetrievalNode(Lc2Node):
                 self._answer(stamp, desc, None)
 
     def _on_range(self, msg: Image) -> None:
-        if msg.encoding != "32FC1":
-            raise InputDropped("wrong_encoding", f"range image must be 32FC1, got "
-                               f"{msg.encoding!r}")
-        try:
-            img = image_to_array(msg)
-        except MessageError as exc:
-            raise InputDropped("malformed_image", str(exc)) from None
+        img = float_image(msg)
         stamp = stamp_to_ns(msg.header.stamp)
         waiting = self._waiting.pop(stamp, None)
         if waiting is not None:
