@@ -114,6 +114,11 @@ class EncoderInfo:
                 "modality": self.modality}
 
 
+def _is_structure(st: np.ndarray, n: int) -> bool:
+    """Whether ``st`` has the stored structure's layout: float16 (n, P, 2)."""
+    return st.dtype == np.float16 and st.ndim == 3 and st.shape[0] == n and st.shape[2] == 2
+
+
 @dataclass(frozen=True)
 class PartData:
     """One image session to write: descriptors with their geotags and entry names.
@@ -158,8 +163,7 @@ class PartData:
         if not np.isfinite(g[:, 4:6]).all():
             raise DatabaseError(f"part {self.name!r}: every entry needs a finite local x, y")
         st = self.structure
-        if st is not None and (st.dtype != np.float16 or st.ndim != 3
-                               or st.shape[0] != d.shape[0] or st.shape[2] != 2):
+        if st is not None and not _is_structure(st, d.shape[0]):
             raise DatabaseError(f"part {self.name!r}: structure must be float16 "
                                 f"({d.shape[0]}, P, 2), got {st.dtype} {st.shape}")
 
@@ -487,8 +491,7 @@ def _load_parts(path: Path, man: Mapping[str, Any], verify: bool
         if n.dtype.kind != "S":
             raise IntegrityError(f"{path}: part {part.get('name')!r} names are {n.dtype}")
         st = arrays.get("structure")
-        if st is not None and (st.dtype != np.float16 or st.ndim != 3
-                               or st.shape[0] != part["count"] or st.shape[2] != 2):
+        if st is not None and not _is_structure(st, part["count"]):
             raise IntegrityError(f"{path}: part {part.get('name')!r} structure is "
                                  f"{st.dtype} {st.shape}, expected float16 (n, P, 2)")
         structure.append(st)
