@@ -307,6 +307,17 @@ def register_structure(image_pts: np.ndarray, scan_pts: np.ndarray,
     return along, across, math.atan2(math.sin(yaw), math.cos(yaw)), score
 
 
+def _calibrated_structure(disparity: np.ndarray, K: np.ndarray, cfg: RegistrationConfig,
+                          R_body_optical: np.ndarray | None
+                          ) -> tuple[DepthCalibration | None, np.ndarray | None]:
+    """The image's road calibration and its structure points; the points are None when the
+    road fit fails or its residual exceeds ``max_calibration_residual``."""
+    cal = calibrate_disparity(disparity, K, cfg.camera_height_m)
+    if cal is None or cal.residual > cfg.max_calibration_residual:
+        return cal, None
+    return cal, image_structure(disparity, K, cal, cfg, R_body_optical)
+
+
 def register_loop(disparity: np.ndarray, K: np.ndarray, scan_points: np.ndarray,
                   yaw_priors_rad: list[float] | np.ndarray, cfg: RegistrationConfig,
                   R_body_optical: np.ndarray | None = None) -> Registration:
@@ -327,11 +338,10 @@ def register_loop(disparity: np.ndarray, K: np.ndarray, scan_points: np.ndarray,
     Raises:
         RegistrationError: bad shapes or intrinsics.
     """
-    cal = calibrate_disparity(disparity, K, cfg.camera_height_m)
-    if cal is None or cal.residual > cfg.max_calibration_residual:
+    cal, pts = _calibrated_structure(disparity, K, cfg, R_body_optical)
+    if pts is None:
         return Registration(False, "calibration", calibration=cal)
-    reg = register_scan(image_structure(disparity, K, cal, cfg, R_body_optical), scan_points,
-                        yaw_priors_rad, cfg)
+    reg = register_scan(pts, scan_points, yaw_priors_rad, cfg)
     return dataclasses.replace(reg, calibration=cal)
 
 
@@ -379,10 +389,10 @@ def stored_structure(disparity: np.ndarray, K: np.ndarray, cfg: RegistrationConf
         RegistrationError: bad shapes or intrinsics.
     """
     out = np.full((cfg.max_points, 2), np.nan, dtype=np.float16)
-    cal = calibrate_disparity(disparity, K, cfg.camera_height_m)
-    if cal is None or cal.residual > cfg.max_calibration_residual:
+    _, pts = _calibrated_structure(disparity, K, cfg, R_body_optical)
+    if pts is None:
         return out
-    pts = _subsample(image_structure(disparity, K, cal, cfg, R_body_optical), cfg.max_points)
+    pts = _subsample(pts, cfg.max_points)
     out[:len(pts)] = pts
     return out
 
