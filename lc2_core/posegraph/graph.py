@@ -607,15 +607,14 @@ def _joint_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     stretches without loops) makes Cholesky report an indeterminate system, and then the
     marginals come from iSAM2 with QR factorisation, which copes.
     """
+    lin = graph.linearize(values)
     n = values.dim()
-    if n <= DENSE_MAX_DIM:
-        lin = graph.linearize(values)
-        if n_queries * _root_dim(lin) ** 3 > n ** 3:
-            dense = _dense_marginals(lin)
-            if dense is not None:
-                return dense
+    if n <= DENSE_MAX_DIM and n_queries * _root_dim(lin) ** 3 > n ** 3:
+        dense = _dense_marginals(lin)
+        if dense is not None:
+            return dense
     try:
-        marginals = gtsam.Marginals(graph, values)
+        marginals = gtsam.Marginals(lin, values)
     except RuntimeError:
         params = gtsam.ISAM2Params()
         params.setFactorization("QR")
