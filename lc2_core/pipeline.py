@@ -50,6 +50,7 @@ raised, so a caller may count the drop and go on.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -72,7 +73,7 @@ if TYPE_CHECKING:
 
 __all__ = ["EncoderStage", "LoopResult", "OdomResult", "PoseGraphStage", "RangeImageResult",
            "RangeImageStage", "RetrievalStage", "database_encoder_info", "loop_candidates",
-           "ros_pose_covariance"]
+           "registration_yaw_priors", "ros_pose_covariance"]
 
 
 @dataclass(frozen=True)
@@ -255,6 +256,15 @@ class EncoderStage:
         return self.model.disparity_encoder.encode(x[None])[0]
 
 
+def registration_yaw_priors(cfg: Config) -> list[float]:
+    """Where a matched image may look in the query scan's frame (radians): the yaws of the
+    query's FoV crops (``retrieval.query_crops``, :func:`crop_offsets_deg`), one of which
+    made the match; the registration searches +- ``registration.yaw_search_deg`` around each."""
+    from lc2_core.model import crop_offsets_deg
+
+    return [math.radians(a) for a in crop_offsets_deg(cfg.retrieval.query_crops)]
+
+
 def database_encoder_info(cfg: Config) -> EncoderInfo:
     """Identity of the disparity encoder of the configured model (``model.weights`` or the
     shipped one), read from its ``config.json`` without loading the weights: the database
@@ -350,9 +360,7 @@ class RetrievalStage:
             ProjectionError: not a 2-D range image.
         """
         import dataclasses
-        import math
 
-        from lc2_core.model.encoder import crop_offsets_deg
         from lc2_core.registration import register_scan, registered_target
 
         cfg = self._cfg
@@ -362,7 +370,7 @@ class RetrievalStage:
         if not self.registers or not todo:
             return out, regs
         pts = unproject(range_image, self._lidar)
-        priors = [math.radians(a) for a in crop_offsets_deg(cfg.retrieval.query_crops)]
+        priors = registration_yaw_priors(cfg)
         for i in todo:
             c = out[i]
             reg = register_scan(self.db.structure_points(c.db_index), pts, priors,

@@ -85,14 +85,13 @@ def run_loops(args: argparse.Namespace) -> int:
         source = f"encoder {model.name}"
     regs = None
     if args.register or cfg.registration.enabled:
-        import math
         import time
 
-        from lc2_core.model.encoder import crop_offsets_deg
+        from lc2_core.pipeline import registration_yaw_priors
         from lc2_core.posegraph.evaluate import register_candidates
 
         t0 = time.perf_counter()
-        priors = [math.radians(a) for a in crop_offsets_deg(cfg.retrieval.query_crops)]
+        priors = registration_yaw_priors(cfg)
         cands, regs = register_candidates(ds, args.session, args.db_session, cands,
                                           cfg.registration, priors,
                                           stamp_tolerance_s=cfg.keyframe.stamp_tolerance_s)
