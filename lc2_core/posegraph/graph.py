@@ -609,11 +609,12 @@ def _joint_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     """
     lin = graph.linearize(values)
     n = values.dim()
-    if n <= DENSE_MAX_DIM and n_queries * _root_dim(lin) ** 3 > n ** 3:
-        dense = _dense_marginals(lin)
-        if dense is not None:
-            return dense
     try:
+        # Both the Bayes tree (for its root clique) and Marginals eliminate by Cholesky.
+        if n <= DENSE_MAX_DIM and n_queries * _root_dim(lin) ** 3 > n ** 3:
+            dense = _dense_marginals(lin)
+            if dense is not None:
+                return dense
         marginals = gtsam.Marginals(lin, values)
     except RuntimeError:
         params = gtsam.ISAM2Params()

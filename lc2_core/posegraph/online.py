@@ -330,6 +330,7 @@ class OnlinePoseGraph:
             # likely wrong (e.g. a bootstrap on too few loops). Re-solve everything in batch.
             log.info("online: %d loops in a row rejected; batch re-solve of all loops",
                      self._reject_streak)
+            self._reject_streak = 0  # a re-solve that fails is not retried on every loop
             self._bootstrap()
         if recheck:
             self._recheck()

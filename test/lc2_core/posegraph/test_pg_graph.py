@@ -142,3 +142,29 @@ def test_loops_without_altitude_leave_the_height_to_the_odometry() -> None:
     # without the anchor's tilt sigma the whole drive pitched: 2.2 m of height over 200 m;
     # now only the odometry's loose height (0.1 m per step) lets the loops bend it a little
     assert np.ptp(res.poses[:, 2, 3]) < 0.5
+
+
+def test_drive_outside_the_database_coverage_solves_without_an_indeterminate_system() -> None:
+    """[M] A 300 m straight drive whose loops all point to geotags of another area 2 km
+    away: GTSAM's Cholesky called the system indeterminate (in the Bayes tree built to size
+    the marginals), and both the batch solve and the online bootstrap raised. Now the
+    marginals fall back to QR and both finish."""
+    from lc2_core.geometry import yaw_matrix
+    from lc2_core.posegraph import LoopCandidate, OnlinePoseGraph
+
+    rng = np.random.default_rng(0)
+    n = 300
+    odom = np.stack([yaw_matrix(0.0, (float(i), 0.0, 0.0)) for i in range(n)])
+    loops = [GeotagLoop(i, int(rng.integers(0, 400)), np.array([*rng.uniform(2000, 2500, 2),
+                                                                  30.0]))
+             for i in range(5, n, 5)]
+    cfg = PoseGraphConfig()
+    res = solve(build_geotag_graph(odom, loops, cfg), cfg, "information")
+    assert np.all(np.isfinite(res.poses))
+    og = OnlinePoseGraph(cfg)
+    by_kf = {lp.keyframe: lp for lp in loops}
+    for i in range(n):
+        og.add_keyframe(0.1 * i, odom[i])
+        if i in by_kf:
+            og.add_loop(LoopCandidate(0.1 * i, i, by_kf[i].db_index, *by_kf[i].xyz))
+    assert np.all(np.isfinite(og.poses()))
