@@ -66,6 +66,7 @@
       max_speed_mps: 60.0  # Odometry implying a higher speed is a position jump and is dropped; 0 = no check. [>= 0.0]
       stamp_tolerance_s: 0.05  # A scan or loop candidate belongs to the keyframe within this time of its stamp. [> 0.0]
     pose_graph:  # GTSAM pose graph and loop rejection (paper section III-D).
+      mode: planar  # planar: loops fix the horizontal position and yaw, the odometry carries height, roll and pitch (ground robots); 3d: every degree of freedom is solved (loops fix height only with loop_use_altitude). [one of planar|3d]
       odom_sigma: 0.1  # Odometry between-factor sigma (variance 1e-2, the paper's). [> 0.0]
       odom_rot_sigma: 0.0  # Rotation sigma (rad) of the odometry factors when it differs from the translation's; 0 = odom_sigma for both (the paper's isotropic 1e-2). [>= 0.0]
       loop_sigma: 100.0  # Loop-factor sigma (variance 1e4, the paper's). [> 0.0]
@@ -75,7 +76,7 @@
       information_threshold: 0.0  # Reject loops whose information-diagonal L2 norm is below this; 0 = automatic. [>= 0.0]
       max_iterations: 100  # Levenberg-Marquardt iterations. [>= 1, <= 100000]
       loop_inlier_radius_m: 15.0  # Consistency scale of a geotag loop: a loop whose residual (normalised by its predicted uncertainty) is beyond this is an outlier for every rejection method. [> 0.0]
-      loop_use_altitude: false  # Loops constrain height too; false: horizontal only (GNSS altitude is poor, odometry height is good).
+      loop_use_altitude: false  # mode 3d: loops constrain height too; false: horizontal only (GNSS altitude is poor, odometry height is good).
       loop_chi2_probability: 0.99  # Relative-pose loops (g2o graphs): chi-square probability of the inlier gate. [> 0.0, < 1.0]
       loop_kernel: huber  # Robust kernel of loop factors while testing them. [one of huber|cauchy|none]
       loop_rot_sigma: 0.5  # Rotation sigma (rad) of full-pose loops (geotag yaw known and loop_position_only false). [> 0.0]
@@ -86,6 +87,13 @@
       anchor_rot_sigma: 3.0  # Yaw sigma (rad) of that prior. [> 0.0]
       anchor_tilt_sigma: 0.01  # Roll / pitch sigma (rad) of that prior: the odom frame's z is up (REP-105), so the tilt is known; loose, a tight loop_sigma lets geotag altitude noise pitch the whole graph. [> 0.0]
       pcm_drift: 0.05  # PCM: odometry drift allowed per metre travelled between two loops' keyframes. [>= 0.0]
+      consistency_gate: true  # Refuse loops whose set the odometry cannot carry onto their geotags by one rigid motion within its drift, or whose fit is not pinned down (loops along one straight street), before and after every rejection method but 'none' (lc2_core.posegraph.consistency).
+      consistency_window_m: 250.0  # Consistency gate: a loop is judged with the loops within this odometry path length of it, metres. [> 0.0]
+      consistency_drift: 0.05  # Consistency gate: odometry drift allowed per metre of path from the window's centre, added to loop_inlier_radius_m. [>= 0.0]
+      consistency_min_loops: 4  # Consistency gate: fewest agreeing loops that make a fit. [>= 2, <= 10000]
+      consistency_min_extent_m: 20.0  # Consistency gate: the agreeing loops' keyframes must spread this far across their main direction (the robot turned), metres. [>= 0.0]
+      consistency_min_turn_deg: 30.0  # Consistency gate: the agreeing loops' keyframes' odometry headings must span this (the robot turned), degrees. [>= 0.0, <= 180.0]
+      consistency_ambiguity: 0.25  # Consistency gate: a window whose left-out loops make a second fit with this fraction of the best fit's loops is ambiguous (all refused). [> 0.0, <= 1.0]
       online_check_every: 10  # Online: rerun the rejection every this many keyframes (and whenever loops are pending). [>= 1]
       online_min_loops: 5  # Online: loops held before the first (bootstrap) solve; twice this many rejected in a row trigger a batch re-solve. [>= 1]
       online_min_span_m: 100.0  # Online: the bootstrap also waits until the held loops' keyframes span this far (odometry): the heading is unobservable from loops a few metres apart, and a bootstrap on clustered loops sent the corrected odometry metres off; 0 = off. [>= 0.0]

@@ -202,6 +202,10 @@ class KeyframeConfig:
 class PoseGraphConfig:
     """GTSAM pose graph and loop rejection (paper section III-D)."""
 
+    mode: str = _p("planar", "planar: loops fix the horizontal position and yaw, the "
+                   "odometry carries height, roll and pitch (ground robots); 3d: every "
+                   "degree of freedom is solved (loops fix height only with "
+                   "loop_use_altitude).", choices=("planar", "3d"))
     odom_sigma: float = _p(0.1, "Odometry between-factor sigma (variance 1e-2, the paper's).",
                            gt=0.0)
     odom_rot_sigma: float = _p(0.0, "Rotation sigma (rad) of the odometry factors when it "
@@ -220,8 +224,9 @@ class PoseGraphConfig:
                                      "residual (normalised by its predicted uncertainty) is "
                                      "beyond this is an outlier for every rejection method.",
                                      gt=0.0)
-    loop_use_altitude: bool = _p(False, "Loops constrain height too; false: horizontal only "
-                                 "(GNSS altitude is poor, odometry height is good).")
+    loop_use_altitude: bool = _p(False, "mode 3d: loops constrain height too; false: "
+                                 "horizontal only (GNSS altitude is poor, odometry height "
+                                 "is good).")
     loop_chi2_probability: float = _p(0.99, "Relative-pose loops (g2o graphs): chi-square "
                                       "probability of the inlier gate.", gt=0.0, lt=1.0)
     loop_kernel: str = _p("huber", "Robust kernel of loop factors while testing them.",
@@ -243,6 +248,28 @@ class PoseGraphConfig:
                                   "whole graph.", gt=0.0)
     pcm_drift: float = _p(0.05, "PCM: odometry drift allowed per metre travelled between "
                           "two loops' keyframes.", ge=0.0)
+    consistency_gate: bool = _p(True, "Refuse loops whose set the odometry cannot carry onto "
+                                "their geotags by one rigid motion within its drift, or "
+                                "whose fit is not pinned down (loops along one straight "
+                                "street), before and after every rejection method but "
+                                "'none' (lc2_core.posegraph.consistency).")
+    consistency_window_m: float = _p(250.0, "Consistency gate: a loop is judged with the loops "
+                                     "within this odometry path length of it, metres.", gt=0.0)
+    consistency_drift: float = _p(0.05, "Consistency gate: odometry drift allowed per metre "
+                                  "of path from the window's centre, added to "
+                                  "loop_inlier_radius_m.", ge=0.0)
+    consistency_min_loops: int = _p(4, "Consistency gate: fewest agreeing loops that make a "
+                                    "fit.", ge=2, le=10000)
+    consistency_min_extent_m: float = _p(20.0, "Consistency gate: the agreeing loops' "
+                                         "keyframes must spread this far across their main "
+                                         "direction (the robot turned), metres.", ge=0.0)
+    consistency_min_turn_deg: float = _p(30.0, "Consistency gate: the agreeing loops' "
+                                         "keyframes' odometry headings must span this "
+                                         "(the robot turned), degrees.", ge=0.0, le=180.0)
+    consistency_ambiguity: float = _p(0.25, "Consistency gate: a window whose left-out loops "
+                                      "make a second fit with this fraction of the best "
+                                      "fit's loops is ambiguous (all refused).",
+                                      gt=0.0, le=1.0)
     online_check_every: int = _p(10, "Online: rerun the rejection every this many keyframes "
                                  "(and whenever loops are pending).", ge=1)
     online_min_loops: int = _p(5, "Online: loops held before the first (bootstrap) solve; "

@@ -11,6 +11,16 @@ from pathlib import Path
 
 __all__ = ["add_loops_parser", "run_loops"]
 
+ADVERSARIAL_KINDS = ("shift", "random", "hub")
+
+
+def _ratio(text: str) -> float:
+    """argparse type: a fraction in [0, 1]."""
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return value
+
 
 def add_loops_parser(sub: argparse._SubParsersAction, name: str) -> None:
     """Register ``lc2 eval loops``."""
@@ -26,7 +36,16 @@ def add_loops_parser(sub: argparse._SubParsersAction, name: str) -> None:
     p.add_argument("--gt-candidates", type=float, default=None, metavar="FALSE_RATIO",
                    help="instead of the encoder: ground-truth matches with this fraction of "
                    "random false ones (0.54 = the paper's 46 %% correct raw loops)")
-    p.add_argument("--seed", type=int, default=0, help="seed of --gt-candidates / re-drift")
+    p.add_argument("--adversarial", choices=ADVERSARIAL_KINDS, default=None,
+                   help="instead of the encoder: ground-truth matches of which --false-ratio "
+                   "are made wrong: shift (the image --shift-m further along the database "
+                   "route), random (a random image >= 50 m away), hub (one image for all)")
+    p.add_argument("--false-ratio", type=_ratio, default=1.0,
+                   help="--adversarial: fraction of the queries made wrong (default 1 = all)")
+    p.add_argument("--shift-m", type=float, default=80.0,
+                   help="--adversarial shift: metres along the database route (default 80)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of --gt-candidates / --adversarial / re-drift")
     p.add_argument("--methods", nargs="+", default=["information", "gnc", "pcm"],
                    choices=["information", "gnc", "pcm", "none"], help="methods to compare")
     p.add_argument("--true-radius", type=float, default=15.0,
@@ -60,6 +79,7 @@ def run_loops(args: argparse.Namespace) -> int:
     from lc2_core.io import atomic_write_json
     from lc2_core.posegraph.candidates import read_candidates, write_candidates
     from lc2_core.posegraph.evaluate import (
+        adversarial_session_candidates,
         evaluate_loops,
         gt_candidates,
         model_candidates,
@@ -71,6 +91,13 @@ def run_loops(args: argparse.Namespace) -> int:
     s, db = ds.session(args.session), ds.session(args.db_session)
     if args.candidates is not None:
         cands, source = read_candidates(args.candidates), f"file {args.candidates}"
+    elif args.adversarial is not None:
+        cands = adversarial_session_candidates(ds, args.session, args.db_session,
+                                               args.adversarial, false_ratio=args.false_ratio,
+                                               shift_m=args.shift_m, seed=args.seed)
+        source = (f"adversarial {args.adversarial} ({args.false_ratio:.2f} false"
+                  + (f", {args.shift_m:g} m" if args.adversarial == "shift" else "")
+                  + f", seed {args.seed})")
     elif args.gt_candidates is not None:
         cands = gt_candidates(ds, args.session, args.db_session,
                               false_ratio=args.gt_candidates, seed=args.seed)
@@ -125,13 +152,14 @@ def run_loops(args: argparse.Namespace) -> int:
     raw = doc["raw"]
     print(f"{args.session} vs {args.db_session} ({source}): {raw['n']} loops, raw precision "
           f"{raw['precision'] if raw['precision'] is None else round(raw['precision'], 3)}, "
-          f"odometry ATE {doc['ate_rmse_odom']:.2f} m")
-    print(f"{'method':<14}{'accepted':>9}{'precision':>10}{'recall':>8}{'ATE m':>8}{'s':>7}")
+          f"odometry ATE {doc['ate_rmse_odom']:.2f} m, height {doc['height_rmse_odom']:.2f} m")
+    print(f"{'method':<14}{'accepted':>9}{'precision':>10}{'recall':>8}{'ATE m':>8}"
+          f"{'height m':>9}{'s':>7}")
     for name, m in doc["methods"].items():
         prec = "-" if m["precision"] is None else f"{m['precision']:.3f}"
         rec = "-" if m["recall"] is None else f"{m['recall']:.3f}"
         print(f"{name:<14}{m['n_accepted']:>9}{prec:>10}{rec:>8}{m['ate_rmse']:>8.2f}"
-              f"{m['seconds']:>7.1f}")
+              f"{m['height_rmse']:>9.2f}{m['seconds']:>7.1f}")
     if regs is not None:
         r = doc["registration"]
         print(f"registration: {r['n_used']} of {r['n']} loops moved across the view "

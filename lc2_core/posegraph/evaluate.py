@@ -3,7 +3,7 @@
 For a query session (its odometry and ground truth) and loop candidates against a database
 session's geotags, :func:`evaluate_loops` solves lc2's graph once per rejection method and
 reports raw loop precision, precision / recall of the accepted loops, and ATE RMSE (after
-SE(3) alignment) of the odometry and of each corrected trajectory.
+SE(3) alignment) and height RMSE of the odometry and of each corrected trajectory.
 
 A candidate is *true* when the ground-truth horizontal distance between the query keyframe
 and the database camera is within ``true_radius_m``.
@@ -33,6 +33,7 @@ import numpy as np
 
 from lc2_core.config import PoseGraphConfig, RegistrationConfig
 from lc2_core.evaluation.trajectory_metrics import align_se3, ate_rmse
+from lc2_core.posegraph.adversarial import adversarial_candidates
 from lc2_core.posegraph.candidates import LoopCandidate, candidates_from_ground_truth
 from lc2_core.posegraph.errors import PoseGraphError
 from lc2_core.posegraph.graph import (
@@ -46,8 +47,9 @@ from lc2_core.posegraph.graph import (
 from lc2_core.registration import Registration, register_loop, registered_target
 from lc2_core.trajectory import Trajectory, write_tum
 
-__all__ = ["LoopEvaluation", "evaluate_loops", "gt_candidates", "model_candidates",
-           "plot_loops", "register_candidates", "registration_summary", "write_registrations",
+__all__ = ["LoopEvaluation", "adversarial_session_candidates", "evaluate_loops",
+           "gt_candidates", "height_rmse", "model_candidates", "plot_loops",
+           "register_candidates", "registration_summary", "write_registrations",
            "write_report"]
 
 log = logging.getLogger(__name__)
@@ -91,13 +93,26 @@ class LoopEvaluation:
                 "precision": tp / int(acc.sum()) if acc.any() else None,
                 "recall": tp / n_true if n_true else None,
                 "ate_rmse": ate_rmse(self.results[name].poses, self.gt),
+                "height_rmse": height_rmse(self.results[name].poses, self.gt),
                 "seconds": self.results[name].seconds,
                 "rounds": self.results[name].rounds,
                 "reasons": dict(Counter(d.reason for d in dec)),
             }
         return {"raw": {"n": n, "n_true": n_true, "precision": n_true / n if n else None},
                 "methods": methods, "ate_rmse_odom": ate_rmse(self.odom, self.gt),
+                "height_rmse_odom": height_rmse(self.odom, self.gt),
                 "n_keyframes": len(self.stamps), "candidates": self.source}
+
+
+def height_rmse(est: np.ndarray, gt: np.ndarray) -> float:
+    """RMS of the vertical error (m) after the ATE's SE(3) alignment of (N, 4, 4) poses.
+
+    The alignment is the one :func:`ate_rmse` uses, so a constant height offset (the map's
+    altitude datum) does not count, a height that wanders along the drive does."""
+    e, g = np.asarray(est)[:, :3, 3], np.asarray(gt)[:, :3, 3]
+    t = align_se3(e, g)
+    dz = (e @ t[:3, :3].T + t[:3, 3])[:, 2] - g[:, 2]
+    return float(np.sqrt(np.mean(dz ** 2)))
 
 
 def candidate_truth(candidates: list[LoopCandidate], query_gt_xy: np.ndarray,
@@ -161,6 +176,19 @@ def gt_candidates(ds: Any, session: str, db_session: str, *, false_ratio: float,
         np.asarray(s.scan_stamps)[scans], s.gt.positions[scans], db.camera_gt.positions,
         db.geotags.xyz, db.geotags.yaw, false_ratio=false_ratio,
         positive_radius_m=positive_radius_m, negative_radius_m=negative_radius_m, seed=seed,
+        query_indices=scans.tolist())
+
+
+def adversarial_session_candidates(ds: Any, session: str, db_session: str, kind: str, *,
+                                   false_ratio: float = 1.0, shift_m: float = 80.0,
+                                   seed: int = 0) -> list[LoopCandidate]:
+    """:func:`~lc2_core.posegraph.adversarial.adversarial_candidates` for every image of
+    ``session`` (its scan is the query) against ``db_session``."""
+    s, db = ds.session(session), ds.session(db_session)
+    scans = np.asarray(s.image_scan_index)
+    return adversarial_candidates(
+        kind, np.asarray(s.scan_stamps)[scans], s.gt.positions[scans], db.camera_gt.positions,
+        db.geotags.xyz, db.geotags.yaw, false_ratio=false_ratio, shift_m=shift_m, seed=seed,
         query_indices=scans.tolist())
 
 

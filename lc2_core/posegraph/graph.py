@@ -42,6 +42,7 @@ A descriptor-distance gate and a rank gate run before any method.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -57,12 +58,15 @@ from scipy.stats import chi2
 from lc2_core.config import PoseGraphConfig
 from lc2_core.geometry import se3_inverse
 from lc2_core.posegraph.candidates import LoopCandidate
+from lc2_core.posegraph.consistency import odometry_consistency
 from lc2_core.posegraph.errors import PoseGraphError, UnknownKeyframeError
 
 __all__ = [
     "FREE_ROT_SIGMA",
     "FREE_Z_SCALE",
     "METHODS",
+    "PLANAR_TILT_SIGMA",
+    "PLANAR_Z_SIGMA",
     "GeotagLoop",
     "LoopDecision",
     "LoopEdge",
@@ -73,6 +77,7 @@ __all__ = [
     "build_geotag_graph",
     "candidates_to_loops",
     "chi2_threshold",
+    "gate_applies",
     "gate_candidates",
     "geotag_key",
     "keyframe_key",
@@ -112,11 +117,24 @@ def keyframe_key(i: int) -> int:
     return gtsam.symbol("x", int(i))
 
 
+#: ``mode: planar``: roll / pitch sigma (rad) and vertical sigma (m) of an odometry step. The
+#: loops observe the horizontal position only, so the odometry carries the height; with the
+#: paper's isotropic 0.1 the chain bent in pitch between loops and the corrected height
+#: wandered by metres (a flat town: -3.4 .. 12.3 m for a true height of 1.8 m).
+PLANAR_TILT_SIGMA = 1e-3
+PLANAR_Z_SIGMA = 0.01
+
+
 def odometry_noise(cfg: PoseGraphConfig) -> gtsam.noiseModel.Base:
-    """Noise of an odometry between-factor: ``odom_sigma`` on translation (m) and
-    ``odom_rot_sigma`` (or ``odom_sigma`` when it is 0) on rotation (rad), GTSAM's Pose3
-    tangent order (rotation first)."""
+    """Noise of an odometry between-factor, GTSAM's Pose3 tangent order (rotation first, body
+    frame): ``odom_sigma`` on translation (m) and ``odom_rot_sigma`` (or ``odom_sigma`` when
+    it is 0) on rotation (rad); with ``mode: planar`` the step's roll, pitch and vertical
+    part are held to :data:`PLANAR_TILT_SIGMA` / :data:`PLANAR_Z_SIGMA` (the odometry's
+    height is kept, the loops correct yaw and the horizontal position)."""
     rot = cfg.odom_rot_sigma or cfg.odom_sigma
+    if cfg.mode == "planar":
+        return gtsam.noiseModel.Diagonal.Sigmas(np.array(
+            [PLANAR_TILT_SIGMA] * 2 + [rot] + [cfg.odom_sigma] * 2 + [PLANAR_Z_SIGMA]))
     return gtsam.noiseModel.Diagonal.Sigmas(np.array([rot] * 3 + [cfg.odom_sigma] * 3))
 
 
@@ -502,7 +520,7 @@ def build_geotag_graph(odom_poses: np.ndarray, loops: list[GeotagLoop], cfg: Pos
                 priors.add(gtsam.PriorFactorPoint3(
                     g, xyz, gtsam.noiseModel.Isotropic.Sigma(3, cfg.geotag_sigma)))
                 values.insert(g, xyz)
-        z_var = cfg.loop_sigma ** 2 if cfg.loop_use_altitude else (
+        z_var = cfg.loop_sigma ** 2 if cfg.loop_use_altitude and cfg.mode == "3d" else (
             FREE_Z_SCALE * cfg.loop_sigma) ** 2
         if full:
             cov = np.diag([cfg.loop_rot_sigma ** 2] * 3 + [cfg.loop_sigma ** 2] * 2 + [z_var])
@@ -836,21 +854,108 @@ def solve(lg: LoopGraph, cfg: PoseGraphConfig,
     if method not in METHODS:
         raise PoseGraphError(f"unknown rejection method {method!r} ({', '.join(METHODS)})")
     t0 = time.perf_counter()
-    rounds = 1
-    if not lg.loops:
-        values = optimize(lg.fixed, lg.initial, cfg.max_iterations)
-        decisions: list[LoopDecision] = []
-    elif method == "information":
-        values, decisions, rounds = _information(lg, cfg)
-    elif method == "gnc":
-        values, decisions, rounds = _gnc(lg, cfg)
-    elif method == "pcm":
-        values, decisions, rounds = _pcm(lg, cfg)
-    else:
-        values = optimize(lg.graph_with(np.ones(len(lg.loops), dtype=bool)), lg.initial,
-                          cfg.max_iterations)
-        res, c2 = _residuals(lg, values)
-        decisions = [LoopDecision(True, "accepted", res[n], c2[n], weight=1.0)
-                     for n in range(len(lg.loops))]
+    gated = method != "none" and gate_applies(lg.loops, cfg)
+    keep = (_consistency(lg, np.ones(len(lg.loops), dtype=bool), cfg) if gated
+            else [None] * len(lg.loops))
+    kept = [e for e, r in zip(lg.loops, keep, strict=True) if r is None]
+    sub = lg if len(kept) == len(lg.loops) else dataclasses.replace(
+        _reanchored(lg, np.array([r is None for r in keep]), cfg), loops=kept)
+    values, sub_decisions, rounds = _run_method(sub, cfg, method)
+    it = iter(sub_decisions)
+    decisions = [next(it) if r is None else LoopDecision(False, r) for r in keep]
+    if gated:
+        values, decisions = _post_gate(lg, cfg, values, decisions)
     return SolveResult(method, lg.poses(values), values, decisions, rounds,
                        time.perf_counter() - t0)
+
+
+def _run_method(lg: LoopGraph, cfg: PoseGraphConfig, method: str
+                ) -> tuple[gtsam.Values, list[LoopDecision], int]:
+    """One rejection method on every loop of ``lg``."""
+    if not lg.loops:
+        return optimize(lg.fixed, lg.initial, cfg.max_iterations), [], 1
+    if method == "information":
+        return _information(lg, cfg)
+    if method == "gnc":
+        return _gnc(lg, cfg)
+    if method == "pcm":
+        return _pcm(lg, cfg)
+    values = optimize(lg.graph_with(np.ones(len(lg.loops), dtype=bool)), lg.initial,
+                      cfg.max_iterations)
+    res, c2 = _residuals(lg, values)
+    return values, [LoopDecision(True, "accepted", res[n], c2[n], weight=1.0)
+                    for n in range(len(lg.loops))], 1
+
+
+#: The anchor fixes the map frame when its yaw sigma (rad) is at most this and its position
+#: sigma at most ``loop_inlier_radius_m``.
+KNOWN_FRAME_ROT_SIGMA = 0.1
+
+
+def gate_applies(loops: list[LoopEdge], cfg: PoseGraphConfig) -> bool:
+    """Whether the odometry-consistency gate judges ``loops``: geotag loops (not loops
+    between keyframes) in a graph whose map frame is unknown. With an anchor that fixes the
+    map frame (a known start) each loop is tested against it by the information test, and
+    the gate's premise - a rigid motion the loops must agree on - does not hold."""
+    known_frame = (cfg.anchor_sigma_m <= cfg.loop_inlier_radius_m
+                   and cfg.anchor_rot_sigma <= KNOWN_FRAME_ROT_SIGMA)
+    return cfg.consistency_gate and not known_frame and bool(loops) and all(
+        e.target_xyz is not None and e.index_b < 0 for e in loops)
+
+
+def _consistency(lg: LoopGraph, tested: np.ndarray, cfg: PoseGraphConfig
+                 ) -> list[str | None]:
+    """Per loop None when the odometry-consistency gate passes it (or it is not tested),
+    else the rejection reason (``odometry_inconsistent`` / ``odometry_ambiguous``)."""
+    ia = np.array([e.index_a for e in lg.loops])
+    targets = np.stack([np.asarray(e.target_xyz)[:2] for e in lg.loops])
+    rot = lg.odom_poses[ia, :2, :2]
+    verdict = odometry_consistency(lg.odom_poses[ia, :2, 3], np.arctan2(rot[:, 1, 0], rot[:, 0, 0]),
+                                   lg.path_length[ia], targets, tested, cfg)
+    return [None if (ok or not t) else f"odometry_{why}"
+            for ok, t, why in zip(verdict.ok, tested, verdict.reason, strict=True)]
+
+
+def _reanchored(lg: LoopGraph, mask: np.ndarray, cfg: PoseGraphConfig) -> LoopGraph:
+    """``lg`` started from a 4-DoF fit of the ``mask`` loops only (initial keyframe values
+    and the anchor prior's mean).
+
+    The graph's own start comes from a fit of every loop; once false ones are refused it
+    can be far off, and the anchor prior left there bends the chain near the first keyframe
+    (a 90 % false stream: 29 m ATE) or leaves Levenberg-Marquardt in a folded minimum."""
+    idx = np.flatnonzero(mask)
+    t = align_4dof(lg.odom_poses[[lg.loops[i].index_a for i in idx], :3, 3],
+                   np.array([lg.loops[i].target_xyz for i in idx]).reshape(-1, 3),
+                   inlier_m=4.0 * cfg.loop_inlier_radius_m)
+    poses = t @ lg.odom_poses
+    values = gtsam.Values(lg.initial)
+    for k, pose in zip(lg.keyframe_keys, poses, strict=True):
+        values.update(k, gtsam.Pose3(pose))
+    odometry = gtsam.NonlinearFactorGraph(lg.odometry)
+    odometry.replace(0, gtsam.PriorFactorPose3(lg.keyframe_keys[0], gtsam.Pose3(poses[0]),
+                                               anchor_noise(cfg)))
+    return dataclasses.replace(lg, odometry=odometry, initial=values)
+
+
+def _post_gate(lg: LoopGraph, cfg: PoseGraphConfig, values: gtsam.Values,
+               decisions: list[LoopDecision]) -> tuple[gtsam.Values, list[LoopDecision]]:
+    """The gate on the set the method accepted: refuse the loops it fails (dropping some can
+    leave others without support, so repeat until the set is stable), re-solve, and give
+    every decision its residual at the final solution."""
+    changed = False
+    for _ in range(len(lg.loops)):
+        accepted = np.array([d.accepted for d in decisions], dtype=bool)
+        reasons = _consistency(lg, accepted, cfg)
+        if all(r is None for r in reasons):
+            break
+        changed = True
+        decisions = [d if r is None else dataclasses.replace(d, accepted=False, reason=r)
+                     for d, r in zip(decisions, reasons, strict=True)]
+    if changed:
+        accepted = np.array([d.accepted for d in decisions], dtype=bool)
+        start = _reanchored(lg, accepted, cfg)
+        values = optimize(start.graph_with(accepted), start.initial, cfg.max_iterations)
+        res, c2 = _residuals(lg, values)
+        decisions = [dataclasses.replace(d, residual=float(res[n]), chi2=float(c2[n]))
+                     for n, d in enumerate(decisions)]
+    return values, decisions

@@ -51,6 +51,7 @@ from lc2_core.config import PoseGraphConfig
 from lc2_core.geometry import se3_inverse
 from lc2_core.io import atomic_open
 from lc2_core.posegraph.candidates import LoopCandidate
+from lc2_core.posegraph.consistency import odometry_consistency
 from lc2_core.posegraph.errors import GraphStateError, PoseGraphError, UnknownKeyframeError
 from lc2_core.posegraph.graph import (
     GeotagLoop,
@@ -58,6 +59,7 @@ from lc2_core.posegraph.graph import (
     LoopEdge,
     anchor_noise,
     build_geotag_graph,
+    gate_applies,
     gate_candidates,
     geotag_key,
     keyframe_key,
@@ -80,6 +82,19 @@ _STATE_VERSION = 1
 _PENDING, _ACCEPTED, _REJECTED = 0, 1, 2
 #: A rejected loop is re-admitted only well inside the threshold (hysteresis: no flapping).
 _READMIT = 0.5
+
+
+def _path_length(odom: list[np.ndarray]) -> list[float]:
+    """Horizontal odometry path length at each keyframe."""
+    if not odom:
+        return []
+    steps = np.linalg.norm(np.diff(np.stack(odom)[:, :2, 3], axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)]).tolist()
+
+
+def _retestable(reason: str) -> bool:
+    """A rejected loop whose verdict may change as the graph grows (not a pre-graph gate)."""
+    return reason == "low_information" or reason.startswith("odometry_")
 
 
 @dataclass
@@ -114,6 +129,7 @@ class OnlinePoseGraph:
         self.stamp_tolerance_s = stamp_tolerance_s
         self._stamps: list[float] = []
         self._odom: list[np.ndarray] = []
+        self._path: list[float] = []  # horizontal odometry path length at each keyframe
         self._loops: list[LoopRecord] = []
         self._geotags: set[int] = set()
         self._anchor = np.eye(4)
@@ -187,6 +203,9 @@ class OnlinePoseGraph:
                 odometry_noise(self.cfg)))
             values.insert(keyframe_key(k), gtsam.Pose3(prev @ rel))
         self._stamps.append(float(stamp))
+        self._path.append(self._path[-1] + float(np.linalg.norm(pose[:2, 3]
+                                                                - self._odom[-1][:2, 3]))
+                          if self._odom else 0.0)
         self._odom.append(pose)
         self._update(factors, values)
         if k > 0 and k % self.cfg.online_check_every == 0:
@@ -315,6 +334,11 @@ class OnlinePoseGraph:
             return
         for rec in pending:
             edge = self._edge(rec)
+            why = self._inconsistent(rec)
+            if why is not None:
+                # not counted in the streak: the gate refuses loops, it does not doubt the graph
+                rec.status, rec.decision = _REJECTED, LoopDecision(False, why)
+                continue
             rec.decision = self._decide(edge, self._d2(rec, edge, in_graph=False))
             if rec.decision.accepted:
                 factors, values = self._geotag_prior(rec, edge)
@@ -335,6 +359,24 @@ class OnlinePoseGraph:
         if recheck:
             self._recheck()
 
+    def _inconsistent(self, rec: LoopRecord) -> str | None:
+        """The odometry-consistency gate on ``rec`` against every loop past the pre-graph
+        gates, as the batch solve's first gate (the information test against the estimate
+        plays the part of its second): None when it passes (or the gate does not apply),
+        else the rejection reason."""
+        recs = [r for r in self._loops if r.status != _REJECTED or _retestable(r.decision.reason)]
+        if not gate_applies([self._edge(r) for r in recs], self.cfg):
+            return None
+        kf = [r.keyframe for r in recs]
+        odom = np.stack([self._odom[k] for k in kf])
+        verdict = odometry_consistency(
+            odom[:, :2, 3], np.arctan2(odom[:, 1, 0], odom[:, 0, 0]),
+            np.asarray(self._path)[kf], np.array([r.candidate.xyz[:2] for r in recs]),
+            np.ones(len(recs), dtype=bool), self.cfg,
+            judge=np.array([r is rec for r in recs]))
+        n = recs.index(rec)
+        return None if verdict.ok[n] else f"odometry_{verdict.reason[n]}"
+
     def _span(self, records: list[LoopRecord]) -> float:
         """Largest horizontal odometry distance between the keyframes of ``records``: the
         lever arm that makes the map heading observable from position-only loops."""
@@ -345,7 +387,7 @@ class OnlinePoseGraph:
         """Re-test up to ``online_max_checks`` loops (round robin over the accepted ones and
         those the information test rejected): remove failing ones, re-admit passing ones."""
         testable = [r for r in self._loops if r.status == _ACCEPTED or (
-            r.status == _REJECTED and r.decision.reason == "low_information")]
+            r.status == _REJECTED and _retestable(r.decision.reason))]
         if not testable or self.cfg.online_max_checks == 0:
             return
         n = min(self.cfg.online_max_checks, len(testable))
@@ -359,13 +401,24 @@ class OnlinePoseGraph:
         for rec in batch:
             edge = self._edge(rec)
             in_graph = rec.status == _ACCEPTED
+            why = self._inconsistent(rec)
+            if why is not None:
+                if in_graph:
+                    remove.append(rec.factor_index)
+                    rec.status, rec.factor_index = _REJECTED, -1
+                if in_graph or rec.decision.reason.startswith("odometry_"):
+                    rec.decision = LoopDecision(False, why)
+                continue
             decision = self._decide(edge, self._d2(rec, edge, in_graph=in_graph))
-            if in_graph or decision.d2 <= _READMIT * edge.threshold_d2:
+            # a loop the gate held back was never doubted by the information test
+            admit = decision.accepted if rec.decision.reason.startswith("odometry_") else (
+                decision.d2 <= _READMIT * edge.threshold_d2)
+            if in_graph or admit:
                 rec.decision = decision
             if in_graph and not decision.accepted:
                 remove.append(rec.factor_index)
                 rec.status, rec.factor_index = _REJECTED, -1
-            elif not in_graph and decision.d2 <= _READMIT * edge.threshold_d2:
+            elif not in_graph and admit:
                 f, v = self._geotag_prior(rec, edge)
                 readmit.push_back(f)
                 readmit_values.insert(v)
@@ -381,7 +434,7 @@ class OnlinePoseGraph:
     def _bootstrap(self) -> None:
         """Batch-solve everything so far and restart iSAM2 from the result."""
         usable = [r for r in self._loops if r.status in (_PENDING, _ACCEPTED) or (
-            r.status == _REJECTED and r.decision.reason == "low_information")]
+            r.status == _REJECTED and _retestable(r.decision.reason))]
         loops = [GeotagLoop(r.keyframe, r.candidate.db_index, r.candidate.xyz, r.candidate.yaw)
                  for r in usable]
         lg = build_geotag_graph(np.stack(self._odom), loops, self.cfg)
@@ -458,8 +511,12 @@ class OnlinePoseGraph:
         return self.latest_pose() @ se3_inverse(self._odom[-1])
 
     def run_check(self) -> None:
-        """Process pending loops, then re-test every loop once (outside the schedule)."""
+        """Process pending loops, re-solve in batch when loops are held back (so the final
+        decisions are the batch solve's), then re-test every loop once (outside the
+        schedule)."""
         self._process()
+        if any(r.status == _REJECTED and _retestable(r.decision.reason) for r in self._loops):
+            self._bootstrap()
         if self._bootstrapped and self.cfg.online_max_checks:
             for _ in range(math.ceil(len(self._loops) / self.cfg.online_max_checks)):
                 self._recheck()
@@ -520,6 +577,7 @@ class OnlinePoseGraph:
             n = len(data["stamps"])
             self._stamps = [float(s) for s in data["stamps"]]
             self._odom = list(np.asarray(data["odom"], dtype=np.float64))
+            self._path = _path_length(self._odom)
             estimate = np.asarray(data["estimate"], dtype=np.float64)
             decisions = meta["decisions"]
             for i in range(len(data["loop_stamp"])):

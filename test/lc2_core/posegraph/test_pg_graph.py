@@ -31,11 +31,15 @@ CONFIGS = {
 
 
 def test_odometry_noise_sigmas() -> None:
-    from lc2_core.posegraph.graph import odometry_noise
+    from lc2_core.posegraph.graph import PLANAR_TILT_SIGMA, PLANAR_Z_SIGMA, odometry_noise
 
-    np.testing.assert_allclose(odometry_noise(PoseGraphConfig()).sigmas(), [0.1] * 6)
+    three_d = PoseGraphConfig(mode="3d")
+    np.testing.assert_allclose(odometry_noise(three_d).sigmas(), [0.1] * 6)
+    np.testing.assert_allclose(odometry_noise(PoseGraphConfig(mode="3d", odom_rot_sigma=0.01)
+                                              ).sigmas(), [0.01] * 3 + [0.1] * 3)
+    # planar (default): roll, pitch and the vertical step are the odometry's, held tight
     np.testing.assert_allclose(odometry_noise(PoseGraphConfig(odom_rot_sigma=0.01)).sigmas(),
-                               [0.01] * 3 + [0.1] * 3)
+                               [PLANAR_TILT_SIGMA] * 2 + [0.01, 0.1, 0.1, PLANAR_Z_SIGMA])
 
 
 def _loops(gt: np.ndarray) -> list[GeotagLoop]:
@@ -168,3 +172,38 @@ def test_drive_outside_the_database_coverage_solves_without_an_indeterminate_sys
         if i in by_kf:
             og.add_loop(LoopCandidate(0.1 * i, i, by_kf[i].db_index, *by_kf[i].xyz))
     assert np.all(np.isfinite(og.poses()))
+
+
+@pytest.mark.parametrize("method", ["information", "gnc", "pcm"])
+def test_planar_mode_holds_the_odometry_height_under_altitude_noise(method: str) -> None:
+    """[I] Geotags with 3 m altitude noise and a drifting odometry on a 2 % slope: with
+    ``mode: planar`` (the default) the corrected height follows the odometry (whose height
+    is right) within 0.5 m, for every method, with the paper's sigmas and with tight loops;
+    ``mode: 3d`` with altitude loops moves it by metres (what planar prevents)."""
+    from lc2_core.geometry import yaw_matrix
+
+    rng = np.random.default_rng(3)
+    gt, odom = [], []
+    yaw_o = 0.0
+    for i in range(400):
+        yaw = 0.0 if i < 200 else np.pi / 2
+        p = (float(min(i, 200)), float(max(0, i - 200)), 0.02 * i)
+        gt.append(yaw_matrix(yaw, p))
+    gt = np.stack(gt)
+    rel = np.linalg.inv(gt[:-1]) @ gt[1:]
+    odom = [gt[0]]
+    for r in rel:
+        yaw_o = np.radians(0.05)
+        odom.append(odom[-1] @ yaw_matrix(yaw_o) @ r)
+    odom = np.stack(odom)
+    loops = [GeotagLoop(i, i, gt[i, :3, 3] + rng.normal(0, [1.0, 1.0, 3.0]))
+             for i in range(0, 400, 5)]
+    for cfg in (PoseGraphConfig(), PoseGraphConfig(loop_sigma=3.0, odom_rot_sigma=0.005)):
+        res = solve(build_geotag_graph(odom, loops, cfg), cfg, method)
+        assert res.accepted.mean() > 0.9
+        dz = res.poses[:, 2, 3] - gt[:, 2, 3]
+        assert np.sqrt(np.mean((dz - dz.mean()) ** 2)) < 0.5, method
+    cfg3 = PoseGraphConfig(mode="3d", loop_use_altitude=True, loop_sigma=3.0)
+    res = solve(build_geotag_graph(odom, loops, cfg3), cfg3, "none")
+    dz = res.poses[:, 2, 3] - gt[:, 2, 3]
+    assert np.sqrt(np.mean((dz - dz.mean()) ** 2)) > 0.5

@@ -18,7 +18,10 @@ from lc2_core.posegraph import (
     solve,
 )
 
-CFG = PoseGraphConfig(loop_sigma=2.0, loop_inlier_radius_m=6.0)
+# The square's odometry drifts 0.5 deg per metre, far beyond the consistency gate's drift
+# model (which holds every loop back here); the gate's online == batch agreement is tested
+# in test_pg_consistency.
+CFG = PoseGraphConfig(loop_sigma=2.0, loop_inlier_radius_m=6.0, consistency_gate=False)
 
 
 def _candidates(stamps, gt, seed=1):
@@ -107,8 +110,9 @@ def test_online_refuses_bad_input(square):
 
 def test_bootstrap_waits_for_loop_spread(square):
     stamps, gt, odom = square
+    # the odometry-consistency gate would hold loops along one street back (tested apart)
     cfg = PoseGraphConfig(loop_sigma=2.0, loop_inlier_radius_m=6.0, online_min_loops=5,
-                          online_min_span_m=30.0)
+                          online_min_span_m=30.0, consistency_gate=False)
     og = OnlinePoseGraph(cfg)
     for i in range(60):
         og.add_keyframe(stamps[i], odom[i])
@@ -127,7 +131,7 @@ def test_bootstrap_in_a_small_area_after_enough_loops(square):
 
     stamps, gt, odom = square
     cfg = PoseGraphConfig(loop_sigma=2.0, loop_inlier_radius_m=6.0, online_min_loops=3,
-                          online_min_span_m=1000.0)
+                          online_min_span_m=1000.0, consistency_gate=False)
     og = OnlinePoseGraph(cfg)
     for i in range(40):
         og.add_keyframe(stamps[i], odom[i])

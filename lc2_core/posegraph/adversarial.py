@@ -1,0 +1,117 @@
+"""Adversarial loop-candidate streams: what a failing retrieval feeds the pose graph.
+
+A relocalizer must not make the trajectory worse than its odometry when retrieval goes
+wrong. :func:`adversarial_candidates` builds the wrong streams met in practice, for
+``lc2 eval loops --adversarial KIND`` and the tests:
+
+* ``shift`` - every replaced query matches the database image ``shift_m`` further along the
+  database route (perceptual aliasing along a street: the pairwise distances between the
+  false loops are nearly those of the true ones, so pairwise tests cannot see it);
+* ``random`` - a random database image at least ``min_false_m`` away;
+* ``hub`` - one database image for every replaced query (a "hub" image that attracts many
+  queries).
+
+Each query whose ground-truth nearest database image lies within ``positive_radius_m``
+starts from that true match; a fraction ``false_ratio`` of them (drawn at random; 1 = all)
+is replaced by the adversary. Truth is judged afterwards by ground truth, as for every
+candidate source (:func:`~lc2_core.posegraph.evaluate.candidate_truth`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from lc2_core.posegraph.candidates import LoopCandidate
+from lc2_core.posegraph.errors import PoseGraphError
+
+__all__ = ["ADVERSARIAL_KINDS", "adversarial_candidates"]
+
+ADVERSARIAL_KINDS = ("shift", "random", "hub")
+
+
+def _route_length(xy: np.ndarray) -> np.ndarray:
+    """(M,) path length along the database route (its images in capture order)."""
+    steps = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def adversarial_candidates(
+    kind: str,
+    query_stamps: np.ndarray,
+    query_gt_positions: np.ndarray,
+    db_gt_positions: np.ndarray,
+    db_geotags: np.ndarray,
+    db_yaw: np.ndarray | None = None,
+    *,
+    false_ratio: float = 1.0,
+    shift_m: float = 80.0,
+    min_false_m: float = 50.0,
+    positive_radius_m: float = 10.0,
+    seed: int = 0,
+    query_indices: Sequence[int] | None = None,
+) -> list[LoopCandidate]:
+    """One candidate per query with a true match, ``false_ratio`` of them made wrong by ``kind``.
+
+    Args:
+        kind: ``shift``, ``random`` or ``hub`` (see the module).
+        query_stamps: (Q,) stamps of the query keyframes.
+        query_gt_positions: (Q, 3) their ground-truth positions (map frame).
+        db_gt_positions: (M, 3) ground-truth positions of the database images, in capture
+            order (the route ``shift`` moves along).
+        db_geotags: (M, 3) their geotags, the loop targets.
+        db_yaw: (M,) geotag headings or None.
+        false_ratio: fraction of the queries replaced, in [0, 1].
+        shift_m: ``shift``: how far along the database route the false match lies (beyond
+            the route's end it lies that far back instead).
+        min_false_m: ``random``: least ground-truth distance of a random false match.
+        positive_radius_m: a query takes part when its nearest image is this close.
+        seed: seed of the draws.
+        query_indices: keyframe indices of the queries (default 0..Q-1).
+
+    Returns:
+        Candidates with ``rank = 0`` and ``distance = NaN``, in query order.
+
+    Raises:
+        PoseGraphError: unknown kind, a ratio outside [0, 1] or inconsistent shapes.
+    """
+    if kind not in ADVERSARIAL_KINDS:
+        raise PoseGraphError(f"unknown adversarial kind {kind!r} ({', '.join(ADVERSARIAL_KINDS)})")
+    if not 0.0 <= false_ratio <= 1.0:
+        raise PoseGraphError(f"false_ratio must be in [0, 1], got {false_ratio}")
+    q = np.asarray(query_gt_positions, dtype=np.float64)
+    dbp = np.asarray(db_gt_positions, dtype=np.float64)
+    tags = np.asarray(db_geotags, dtype=np.float64)
+    stamps = np.asarray(query_stamps, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != 3 or stamps.shape != (len(q),):
+        raise PoseGraphError("query positions must be (Q, 3) with (Q,) stamps")
+    if dbp.ndim != 2 or dbp.shape[1] != 3 or tags.shape != dbp.shape or len(dbp) < 2:
+        raise PoseGraphError("database positions and geotags must both be (M, 3), M >= 2")
+    yaw = np.full(len(dbp), np.nan) if db_yaw is None else np.asarray(db_yaw, np.float64)
+    idx = np.arange(len(q)) if query_indices is None else np.asarray(query_indices)
+    rng = np.random.default_rng(seed)
+    d = np.linalg.norm(q[:, None, :2] - dbp[None, :, :2], axis=2)
+    nearest = d.argmin(axis=1)
+    queries = np.flatnonzero(d[np.arange(len(q)), nearest] <= positive_radius_m)
+    replaced = set(rng.choice(queries, size=round(false_ratio * len(queries)),
+                              replace=False).tolist())
+    s = _route_length(dbp[:, :2])
+    hub = int(rng.integers(len(dbp)))
+    out = []
+    for qi in queries:
+        j = int(nearest[qi])
+        if qi in replaced:
+            if kind == "shift":
+                target = s[j] + shift_m if s[j] + shift_m <= s[-1] else s[j] - shift_m
+                j = int(np.argmin(np.abs(s - target)))
+            elif kind == "random":
+                far = np.flatnonzero(d[qi] >= min_false_m)
+                if far.size == 0:
+                    continue
+                j = int(rng.choice(far))
+            else:
+                j = hub
+        out.append(LoopCandidate(float(stamps[qi]), int(idx[qi]), j, *map(float, tags[j]),
+                                 yaw=float(yaw[j]), rank=0))
+    return out

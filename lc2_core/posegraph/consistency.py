@@ -1,0 +1,225 @@
+"""Odometry consistency of a set of geotag loops: the gate that keeps lc2 no worse than odometry.
+
+A loop says "keyframe i is at geotag g". A *set* of loops is believable only when the
+odometry can carry the keyframes onto their geotags by one rigid motion (yaw and
+translation), up to the odometry's drift, and when that motion is pinned down by the
+geometry. :func:`odometry_consistency` tests each loop against the loops near it along the
+odometry path:
+
+1. its window: the loops whose keyframes lie within ``consistency_window_m`` of path length;
+2. a robust rigid 2-D fit of those keyframes' odometry positions onto their geotags
+   (RANSAC on pairs, then least squares on the inliers); a loop is an inlier when the
+   fitted motion puts its keyframe within ``loop_inlier_radius_m`` plus
+   ``consistency_drift`` times the path length from the window's centre of its geotag;
+3. the fit counts only when it is *observable*: at least ``consistency_min_loops`` inliers
+   whose keyframes spread at least ``consistency_min_extent_m`` across their main
+   direction and whose odometry headings span ``consistency_min_turn_deg``. Loops along
+   one straight street fit any shift along that street (the false loops of a retrieval
+   that confuses a place with the one 80 m further on fit as well as the true ones), so
+   they wait until the robot has turned. Both tests are needed: a U-turn on one street
+   turns without spreading, and a drifting odometry bends a straight street by tens of
+   metres over a window without turning;
+4. fits are scored MSAC-style (each inlier counts ``1 - (residual / tolerance)^2``), so
+   the tight fit of true loops beats a loose accidental agreement of as many false ones;
+5. the fit must be the window's only explanation: the loops it leaves out may not hold a
+   second tight fit (observable or not) that scores at least ``consistency_ambiguity``
+   times the best and takes that fraction of the left-out loops. A retrieval that
+   systematically confuses places (a whole stream shifted along a staircase of blocks)
+   leaves structured left-overs that make a second plausible fit; true loops leave few
+   left-overs, and random false loops leave many that agree on nothing;
+6. the loop is *consistent* when it is an inlier of that fit, ``ambiguous`` when the
+   window has no observable fit or two, ``inconsistent`` otherwise.
+
+Patterns that cannot all be right fail here whatever the graph's noise model says: many
+queries far apart along the odometry matched to one database image (a hub), matches that
+fold the trajectory, or a whole stream shifted along the route. The test uses only the
+odometry and the geotags, so it runs before any solve (cheap, and not misled by a solution
+that false loops have already bent) and again on the set a rejection method accepted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from lc2_core.config import PoseGraphConfig
+
+__all__ = ["CONSISTENT", "ConsistencyVerdict", "odometry_consistency"]
+
+CONSISTENT = "consistent"
+#: RANSAC hypotheses per window (pairs of loops): with 10 % of the window's loops true, 512
+#: pairs hold a true pair with probability 0.994.
+_HYPOTHESES = 512
+#: Best-scoring hypotheses refined by least squares per window.
+_REFINED = 16
+#: A fit is *tight* when the mean of ``(residual / tolerance)^2`` over its inliers is at most
+#: this. Agreements by chance spread evenly over the tolerance disc (mean 0.5); true loops
+#: sit a few metres from their fit (0.05 - 0.2 on drifting odometry).
+_TIGHT = 0.25
+#: The same bound for a rival fit of the left-out loops (it only has to be plausible).
+_RIVAL_TIGHT = 0.4
+
+
+@dataclass(frozen=True)
+class ConsistencyVerdict:
+    """Per loop the outcome of :func:`odometry_consistency`.
+
+    Attributes:
+        ok: (L,) the loop is consistent (only loops that were tested can be).
+        reason: per loop ``consistent``, ``inconsistent``, ``ambiguous`` or ``untested``
+            (not judged).
+        support: (L,) inliers of the fit the loop was judged by (0 when untested).
+    """
+
+    ok: np.ndarray
+    reason: list[str]
+    support: np.ndarray
+
+
+def _rigid_from_pairs(p: np.ndarray, g: np.ndarray, a: np.ndarray, b: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 2, 2) rotations and (K, 2) translations mapping ``p[a], p[b]`` onto ``g[a], g[b]``."""
+    dp, dg = p[b] - p[a], g[b] - g[a]
+    yaw = np.arctan2(dg[:, 1], dg[:, 0]) - np.arctan2(dp[:, 1], dp[:, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    mid_p, mid_g = 0.5 * (p[a] + p[b]), 0.5 * (g[a] + g[b])
+    return rot, mid_g - np.einsum("kij,kj->ki", rot, mid_p)
+
+
+def _rigid_lsq(p: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares 2-D rotation and translation with ``g ~ R p + t`` (Kabsch)."""
+    cp, cg = p.mean(0), g.mean(0)
+    h = (p - cp).T @ (g - cg)
+    yaw = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot = np.array([[c, -s], [s, c]])
+    return rot, cg - rot @ cp
+
+
+def _heading_span(yaw: np.ndarray) -> float:
+    """Smallest arc (rad) that holds every heading in ``yaw``."""
+    if len(yaw) < 2:
+        return 0.0
+    a = np.sort(np.mod(yaw, 2 * math.pi))
+    gaps = np.diff(np.concatenate([a, [a[0] + 2 * math.pi]]))
+    return float(2 * math.pi - gaps.max())
+
+
+def _cross_extent(p: np.ndarray) -> float:
+    """Spread (m) of points across their main direction (0 for fewer than 3 points)."""
+    if len(p) < 3:
+        return 0.0
+    q = p - p.mean(0)
+    _, vecs = np.linalg.eigh(q.T @ q)
+    minor = q @ vecs[:, 0]
+    return float(minor.max() - minor.min())
+
+
+def odometry_consistency(odom_xy: np.ndarray, odom_yaw: np.ndarray, path_m: np.ndarray,
+                         target_xy: np.ndarray, tested: np.ndarray, cfg: PoseGraphConfig,
+                         judge: np.ndarray | None = None) -> ConsistencyVerdict:
+    """Judge each tested loop against the tested loops near it (see the module).
+
+    Args:
+        odom_xy: (L, 2) odometry position of each loop's keyframe.
+        odom_yaw: (L,) odometry heading of each loop's keyframe, radians.
+        path_m: (L,) odometry path length at each loop's keyframe.
+        target_xy: (L, 2) each loop's geotag.
+        tested: (L,) bool, the loops that take part (the others are ``untested``).
+        cfg: the ``pose_graph`` section (``loop_inlier_radius_m`` and ``consistency_*``).
+        judge: (L,) bool, the tested loops to give a verdict (default all tested; the
+            online graph judges the loops that arrive against the accepted ones).
+
+    Returns:
+        The per-loop verdict; deterministic for given inputs.
+    """
+    p = np.asarray(odom_xy, dtype=np.float64).reshape(-1, 2)
+    yaw = np.asarray(odom_yaw, dtype=np.float64).reshape(-1)
+    g = np.asarray(target_xy, dtype=np.float64).reshape(-1, 2)
+    s = np.asarray(path_m, dtype=np.float64).reshape(-1)
+    tested = np.asarray(tested, dtype=bool).reshape(-1)
+    n = len(p)
+    ok = np.zeros(n, dtype=bool)
+    support = np.zeros(n, dtype=np.int64)
+    idx_tested = np.flatnonzero(tested)
+    judged = idx_tested if judge is None else np.flatnonzero(tested & np.asarray(judge, bool))
+    reason = ["untested"] * n
+    radius, drift = cfg.loop_inlier_radius_m, cfg.consistency_drift
+    for i in judged:
+        win = idx_tested[np.abs(s[idx_tested] - s[i]) <= cfg.consistency_window_m]
+        tol = radius + drift * np.abs(s[win] - s[i])
+        fit = _best_fit(p[win], yaw[win], g[win], tol, cfg, seed=int(i))
+        if fit is None:
+            reason[i] = "ambiguous"
+            continue
+        best, score = fit
+        rest = ~best
+        second = _best_fit(p[win][rest], yaw[win][rest], g[win][rest], tol[rest], cfg,
+                           seed=int(i) + 1, observable=False, tight=_RIVAL_TIGHT)
+        if (second is not None and second[1] >= cfg.consistency_ambiguity * score
+                and second[0].sum() >= cfg.consistency_ambiguity * rest.sum()):
+            reason[i] = "ambiguous"
+            continue
+        support[i] = int(best.sum())
+        ok[i] = bool(best[int(np.flatnonzero(win == i)[0])])
+        reason[i] = CONSISTENT if ok[i] else "inconsistent"
+    return ConsistencyVerdict(ok, reason, support)
+
+
+def _observable(p: np.ndarray, yaw: np.ndarray, cfg: PoseGraphConfig) -> bool:
+    """Loops whose keyframes pin a rigid fit: enough of them, spread and turning."""
+    return (len(p) >= cfg.consistency_min_loops
+            and _cross_extent(p) >= cfg.consistency_min_extent_m
+            and _heading_span(yaw) >= math.radians(cfg.consistency_min_turn_deg))
+
+
+def _msac(res: np.ndarray, tol: np.ndarray) -> np.ndarray:
+    """MSAC score of each hypothesis row of residuals: sum over inliers of
+    ``1 - (res / tol)^2``, so a tight fit outscores a loose one of as many inliers (true
+    loops sit a few metres from their fit, accidental agreements anywhere within ``tol``)."""
+    return np.clip(1.0 - (res / tol) ** 2, 0.0, None).sum(-1)
+
+
+def _best_fit(p: np.ndarray, yaw: np.ndarray, g: np.ndarray, tol: np.ndarray,
+              cfg: PoseGraphConfig, seed: int, observable: bool = True,
+              tight: float = _TIGHT) -> tuple[np.ndarray, float] | None:
+    """Inlier mask and MSAC score of the best-scoring tight rigid fit of at least
+    ``consistency_min_loops`` inliers (observable ones only, unless ``observable`` is
+    false), or None."""
+    m = len(p)
+    if m < cfg.consistency_min_loops or (observable and not _observable(p, yaw, cfg)):
+        return None
+    rng = np.random.default_rng(seed)
+    a = rng.integers(0, m, _HYPOTHESES)
+    b = rng.integers(0, m, _HYPOTHESES)
+    # a pair pins the yaw only when its keyframes are well apart and its two geotags agree
+    # with the odometry on their distance
+    d_p = np.linalg.norm(p[b] - p[a], axis=1)
+    d_g = np.linalg.norm(g[b] - g[a], axis=1)
+    usable = (d_p >= 2.0 * cfg.loop_inlier_radius_m) & (np.abs(d_p - d_g) <= tol[a] + tol[b])
+    if not usable.any():
+        return None
+    rot, t = _rigid_from_pairs(p, g, a[usable], b[usable])
+    res = np.linalg.norm(np.einsum("kij,mj->kmi", rot, p) + t[:, None, :] - g[None], axis=2)
+    scores = _msac(res, tol[None])
+    best: tuple[np.ndarray, float] | None = None
+    # refine the best hypotheses (least squares on their inliers) until one is observable
+    for k in np.argsort(-scores, kind="stable")[:_REFINED]:
+        mask = res[k] <= tol
+        if mask.sum() < 2:
+            continue
+        r, tt = _rigid_lsq(p[mask], g[mask])
+        # the refit, or the hypothesis itself when the refit is not tight
+        for res_k in (np.linalg.norm(p @ r.T + tt - g, axis=1), res[k]):
+            inl = res_k <= tol
+            score = float(_msac(res_k, tol))
+            if ((best is None or score > best[1])
+                    and inl.sum() >= cfg.consistency_min_loops
+                    and np.mean((res_k[inl] / tol[inl]) ** 2) <= tight
+                    and (not observable or _observable(p[inl], yaw[inl], cfg))):
+                best = (inl, score)
+                break
+    return best

@@ -1,0 +1,168 @@
+"""[I] The odometry-consistency gate and the adversarial candidate streams.
+
+A staircase drive through a grid (legs of 40-70 m, turning left and right) with a drifting
+odometry; the "database" is the drive's own ground truth every 5 m, geotagged with GNSS-like
+noise. Every adversary must be refused by the gate and by every method (at most 5 % of the
+loops accepted, ATE within 1.05 x the odometry's); a true stream and a 90 % false mixture
+must keep their true loops.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from lc2_core.config import PoseGraphConfig
+from lc2_core.evaluation.trajectory_metrics import ate_rmse
+from lc2_core.geometry import se3_inverse, yaw_matrix
+from lc2_core.posegraph import GeotagLoop, build_geotag_graph, solve
+from lc2_core.posegraph.adversarial import ADVERSARIAL_KINDS, adversarial_candidates
+from lc2_core.posegraph.consistency import odometry_consistency
+
+CFG = PoseGraphConfig()
+
+
+def _staircase(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Ground truth (1 m steps, ~900 m) and odometry with a yaw random walk and bias."""
+    rng = np.random.default_rng(seed)
+    poses, yaw, p = [], 0.0, np.zeros(3)
+    turn = 1.0
+    while len(poses) < 900:
+        for _ in range(int(rng.uniform(40, 70))):
+            poses.append(yaw_matrix(yaw, tuple(p)))
+            p = p + np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        yaw += turn * np.pi / 2
+        turn = -turn if rng.random() < 0.7 else turn
+    gt = np.stack(poses[:900])
+    rel = se3_inverse(gt[:-1]) @ gt[1:]
+    odom, bias = [yaw_matrix(np.radians(20.0), (5.0, -3.0, 0.0)) @ gt[0]], np.radians(0.01)
+    for r in rel:
+        odom.append(odom[-1] @ yaw_matrix(bias + rng.normal(0, np.radians(0.3))) @ r)
+    return gt, np.stack(odom)
+
+
+@pytest.fixture(scope="module")
+def town() -> dict[str, np.ndarray]:
+    gt, odom = _staircase()
+    rng = np.random.default_rng(1)
+    db_idx = np.arange(0, len(gt), 5)
+    db_gt = gt[db_idx, :3, 3] + rng.normal(0, 1.5, (len(db_idx), 3)) * [1, 1, 0]  # other lane
+    tags = db_gt + rng.normal(0, 2.5, db_gt.shape)
+    q = np.arange(3, len(gt), 5)
+    return {"gt": gt, "odom": odom, "db_gt": db_gt, "tags": tags, "q": q}
+
+
+def _stream(town: dict[str, np.ndarray], kind: str, ratio: float, seed: int = 0):
+    q = town["q"]
+    cands = adversarial_candidates(kind, q * 0.1, town["gt"][q, :3, 3], town["db_gt"],
+                                   town["tags"], false_ratio=ratio, seed=seed,
+                                   query_indices=q.tolist())
+    loops = [GeotagLoop(c.query_index, c.db_index, c.xyz) for c in cands]
+    truth = np.array([np.linalg.norm(town["gt"][c.query_index, :2, 3]
+                                     - town["db_gt"][c.db_index, :2]) <= 15.0 for c in cands])
+    return loops, truth
+
+
+def test_adversarial_kinds_make_the_wrong_matches_they_name(town) -> None:
+    q = town["q"]
+    args = (q * 0.1, town["gt"][q, :3, 3], town["db_gt"], town["tags"])
+    true = adversarial_candidates("shift", *args, false_ratio=0.0)
+    assert len(true) == len(q)
+    shifted = adversarial_candidates("shift", *args, shift_m=80.0)
+    moved = [s.db_index - t.db_index for s, t in zip(shifted, true, strict=True)]
+    # 80 m further along the database route (images 5 m apart plus lane noise: 13-17 images),
+    # or back at the route's end
+    assert all(13 <= abs(m) <= 17 for m in moved)
+    assert sum(m > 0 for m in moved) > 0.8 * len(moved)
+    hub = adversarial_candidates("hub", *args)
+    assert len({c.db_index for c in hub}) == 1
+    rand = adversarial_candidates("random", *args, false_ratio=0.5, seed=3)
+    d = np.linalg.norm(town["gt"][q, :2, 3] - town["db_gt"][[c.db_index for c in rand], :2],
+                       axis=1)
+    assert np.sum(d >= 50.0) == round(0.5 * len(q)) and np.sum(d <= 10.0) == len(q) // 2
+    with pytest.raises(Exception, match="unknown adversarial kind"):
+        adversarial_candidates("nosuch", *args)
+    assert set(ADVERSARIAL_KINDS) == {"shift", "random", "hub"}
+
+
+def _gate(town, loops, cfg=CFG):
+    lg = build_geotag_graph(town["odom"], loops, cfg)
+    ia = np.array([lp.keyframe for lp in loops])
+    yaw = np.arctan2(lg.odom_poses[ia, 1, 0], lg.odom_poses[ia, 0, 0])
+    return odometry_consistency(lg.odom_poses[ia, :2, 3], yaw, lg.path_length[ia],
+                                np.stack([lp.xyz[:2] for lp in loops]),
+                                np.ones(len(loops), dtype=bool), cfg)
+
+
+def test_gate_keeps_a_true_stream_and_refuses_a_shifted_one(town) -> None:
+    loops, truth = _stream(town, "shift", 0.0)
+    v = _gate(town, loops)
+    assert truth.mean() > 0.95 and v.ok[truth].mean() > 0.95
+    loops, truth = _stream(town, "shift", 1.0)
+    v = _gate(town, loops)
+    assert v.ok[~truth].mean() <= 0.05
+    assert {"ambiguous", "inconsistent"} >= set(np.array(v.reason)[~v.ok])
+
+
+def test_loops_along_one_straight_street_wait_for_a_turn() -> None:
+    """Loops along a straight 200 m street fit any shift along it: ambiguous, whatever
+    their truth; the same loops around a corner are consistent."""
+    odom = np.stack([yaw_matrix(0.0, (float(i), 0.0, 0.0)) for i in range(200)])
+    loops = [GeotagLoop(i, i, np.array([i + 80.0, 0.0, 0.0])) for i in range(0, 200, 5)]
+    lg = build_geotag_graph(odom, loops, CFG)
+    ia = np.array([lp.keyframe for lp in loops])
+    v = odometry_consistency(lg.odom_poses[ia, :2, 3], np.zeros(len(ia)), lg.path_length[ia],
+                             np.stack([lp.xyz[:2] for lp in loops]), np.ones(len(ia), bool),
+                             CFG)
+    assert not v.ok.any() and set(v.reason) == {"ambiguous"}
+
+
+@pytest.mark.parametrize("kind", ["shift", "random", "hub"])
+@pytest.mark.parametrize("method", ["information", "gnc", "pcm"])
+def test_every_method_refuses_an_all_false_stream(town, kind: str, method: str) -> None:
+    loops, truth = _stream(town, kind, 1.0)
+    res = solve(build_geotag_graph(town["odom"], loops, CFG), CFG, method)
+    assert res.accepted[~truth].sum() <= 0.05 * (~truth).sum()
+    assert ate_rmse(res.poses, town["gt"]) <= 1.05 * ate_rmse(town["odom"], town["gt"])
+    # without the gate the same stream folds the trajectory (what the gate prevents)
+    if kind == "shift" and method == "information":
+        off = dataclasses.replace(CFG, consistency_gate=False)
+        bad = solve(build_geotag_graph(town["odom"], loops, off), off, method)
+        assert ate_rmse(bad.poses, town["gt"]) > 1.5 * ate_rmse(town["odom"], town["gt"])
+
+
+def test_a_mixture_with_90_percent_false_keeps_precision_and_beats_the_odometry(town) -> None:
+    loops, truth = _stream(town, "random", 0.9, seed=2)
+    res = solve(build_geotag_graph(town["odom"], loops, CFG), CFG, "information")
+    acc = res.accepted
+    assert acc.sum() >= 0.5 * truth.sum() and (acc & truth).sum() >= 0.95 * acc.sum()
+    assert ate_rmse(res.poses, town["gt"]) < ate_rmse(town["odom"], town["gt"])
+    reasons = {d.reason for d in res.decisions}
+    assert reasons & {"odometry_inconsistent", "odometry_ambiguous"}
+
+
+@pytest.mark.parametrize(("kind", "ratio"), [("shift", 0.0), ("random", 0.9), ("shift", 1.0)])
+def test_online_graph_decides_as_the_batch_solve(town, kind: str, ratio: float) -> None:
+    """The online graph (gate on arrival, information test against the estimate, re-checks)
+    never accepts more than 5 % of a false stream while it runs, keeps its precision on a
+    mixture, and a final check ends with the batch decisions on the same candidates."""
+    from lc2_core.posegraph import LoopCandidate, OnlinePoseGraph
+
+    loops, truth = _stream(town, kind, ratio, seed=2)
+    batch = solve(build_geotag_graph(town["odom"], loops, CFG), CFG, "information")
+    og = OnlinePoseGraph(CFG)
+    by_kf = {lp.keyframe: lp for lp in loops}
+    for i, pose in enumerate(town["odom"]):
+        og.add_keyframe(0.1 * i, pose)
+        if i in by_kf:
+            og.add_loop(LoopCandidate(0.1 * i, i, by_kf[i].db_index, *by_kf[i].xyz))
+        live = np.array([r.status == 1 for r in og.loops], dtype=bool)
+        assert live[~truth[:len(live)]].sum() <= max(2, 0.05 * (~truth).sum())
+    if truth.mean() > 0.5:
+        assert live[truth].mean() > 0.9
+    og.run_check()
+    online = np.array([r.status == 1 for r in og.loops])
+    assert np.sum(online != batch.accepted) <= max(2, 0.03 * len(loops))
+    assert online[~truth].sum() <= 0.05 * max(1, (~truth).sum())
