@@ -865,6 +865,10 @@ def solve(lg: LoopGraph, cfg: PoseGraphConfig,
     decisions = [next(it) if r is None else LoopDecision(False, r) for r in keep]
     if gated:
         values, decisions = _post_gate(lg, cfg, values, decisions)
+    if lg.loops and not any(d.accepted for d in decisions):
+        # no loop: the odometry itself (a solve the refused loops bent may not have relaxed)
+        start = _reanchored(lg, np.zeros(len(lg.loops), dtype=bool), cfg)
+        values = optimize(start.fixed, start.initial, cfg.max_iterations)
     return SolveResult(method, lg.poses(values), values, decisions, rounds,
                        time.perf_counter() - t0)
 
