@@ -62,7 +62,8 @@
       distance_m: 1.0  # Travelled distance between keyframes. [>= 0.0]
       time_s: 0.0  # Also a keyframe after this much time; 0 = distance only. [>= 0.0]
       query_distance_m: 5.0  # Travelled distance between retrieval queries. [>= 0.0]
-      max_gap_s: 2.0  # An odometry stamp this far after the last one is a jump and is dropped unless the next sample confirms it; 0 = no check. [>= 0.0]
+      max_gap_s: 2.0  # An odometry stamp this far after the last one is a jump and is dropped until jump_confirm_samples confirm it; 0 = no check. [>= 0.0]
+      jump_confirm_samples: 5  # Odometry that jumps (forward beyond max_gap_s, or backwards) is adopted as the new clock only at the Nth consecutive sample consistent with it (the first N-1 are dropped); a shorter glitch costs only its own samples. [>= 1, <= 1000]
       max_speed_mps: 60.0  # Odometry implying a higher speed is a position jump and is dropped; 0 = no check. [>= 0.0]
       stamp_tolerance_s: 0.05  # A scan or loop candidate belongs to the keyframe within this time of its stamp. [> 0.0]
     pose_graph:  # GTSAM pose graph and loop rejection (paper section III-D).

@@ -191,7 +191,13 @@ class KeyframeConfig:
     time_s: float = _p(0.0, "Also a keyframe after this much time; 0 = distance only.", ge=0.0)
     query_distance_m: float = _p(5.0, "Travelled distance between retrieval queries.", ge=0.0)
     max_gap_s: float = _p(2.0, "An odometry stamp this far after the last one is a jump and is "
-                          "dropped unless the next sample confirms it; 0 = no check.", ge=0.0)
+                          "dropped until jump_confirm_samples confirm it; 0 = no check.",
+                          ge=0.0)
+    jump_confirm_samples: int = _p(5, "Odometry that jumps (forward beyond max_gap_s, or "
+                                   "backwards) is adopted as the new clock only at the Nth "
+                                   "consecutive sample consistent with it (the first N-1 are "
+                                   "dropped); a shorter glitch costs only its own samples.",
+                                   ge=1, le=1000)
     max_speed_mps: float = _p(60.0, "Odometry implying a higher speed is a position jump and is "
                               "dropped; 0 = no check.", ge=0.0)
     stamp_tolerance_s: float = _p(0.05, "A scan or loop candidate belongs to the keyframe within "

@@ -66,19 +66,106 @@ def test_gate_rejects_backwards_and_keeps_state() -> None:
     gate.accept(StampedPose(3 * S, _pose(0)))
 
 
+def _reasons(gate: OdometryGate, stamps: list[int], xs: list[float] | None = None
+             ) -> list[str | None]:
+    """Feed ``stamps`` (at ``xs``, default 1 m per sample); the drop reason of each, or None."""
+    out: list[str | None] = []
+    for i, stamp in enumerate(stamps):
+        try:
+            gate.accept(StampedPose(stamp, _pose(xs[i] if xs is not None else float(i))))
+            out.append(None)
+        except StampError as exc:
+            out.append(exc.reason)
+    return out
+
+
+DAY = 86_400 * S
+
+
 def test_gate_time_jump_single_outlier_and_confirmed_jump() -> None:
-    gate = OdometryGate(KeyframeConfig(max_gap_s=1.0, max_speed_mps=0.0))
+    gate = OdometryGate(KeyframeConfig(max_gap_s=1.0, max_speed_mps=0.0,
+                                       jump_confirm_samples=3))
     gate.accept(StampedPose(0, _pose(0)))
     # a lone stamp far ahead is dropped, the stream continues from the last good sample
     with pytest.raises(StampError) as err:
         gate.accept(StampedPose(100 * S, _pose(0)))
     assert err.value.reason == "stamp_jump"
     gate.accept(StampedPose(S // 10, _pose(0)))
-    # a real jump: the sample after it continues from it, so that one is accepted
-    with pytest.raises(StampError):
-        gate.accept(StampedPose(50 * S, _pose(0)))
-    gate.accept(StampedPose(50 * S + S // 10, _pose(0)))
-    assert gate.last.stamp_ns == 50 * S + S // 10
+    assert gate.reanchored is None
+    # a real jump: adopted by the third consistent sample of the new stream
+    assert _reasons(gate, [50 * S, 50 * S + S // 10, 50 * S + 2 * S // 10],
+                    [0.0, 0.0, 0.0]) == ["stamp_jump", "stamp_jump", None]
+    assert gate.last is not None and gate.last.stamp_ns == 50 * S + 2 * S // 10
+    assert gate.reanchored is not None and not gate.reanchored.backwards
+    assert (gate.reanchored.from_ns, gate.reanchored.first_ns) == (S // 10, 50 * S)
+
+
+def test_gate_two_samples_a_day_ahead_cost_two_samples() -> None:
+    # the issue's stream: 10 Hz, 1 m per sample; samples 40 and 41 carry a stamp a day ahead
+    stamps = [i * S // 10 for i in range(120)]
+    stamps[40] += DAY
+    stamps[41] += DAY
+    gate = OdometryGate(KeyframeConfig(max_gap_s=2.0, max_speed_mps=60.0))
+    reasons = _reasons(gate, stamps)
+    assert reasons[40:42] == ["stamp_jump", "stamp_jump"]
+    assert sum(r is not None for r in reasons) == 2  # 118 of 120 accepted
+    assert gate.last is not None and gate.last.stamp_ns == stamps[-1]
+    # a burst one sample short of the confirmation count is still only a glitch
+    n = KeyframeConfig().jump_confirm_samples
+    stamps = [i * S // 10 + (DAY if 40 <= i < 40 + n - 1 else 0) for i in range(120)]
+    reasons = _reasons(OdometryGate(KeyframeConfig(max_gap_s=2.0)), stamps)
+    assert sum(r is not None for r in reasons) == n - 1
+
+
+def test_gate_reanchors_on_a_persistent_clock_change_forward_and_back() -> None:
+    cfg = KeyframeConfig(max_gap_s=2.0, max_speed_mps=60.0, jump_confirm_samples=4)
+    # the clock steps a day ahead for good at sample 20: samples 20-22 dropped, 23 on accepted
+    stamps = [i * S // 10 + (DAY if i >= 20 else 0) for i in range(60)]
+    gate = OdometryGate(cfg)
+    reasons = _reasons(gate, stamps)
+    assert reasons[20:24] == ["stamp_jump"] * 3 + [None]
+    assert sum(r is not None for r in reasons) == 3
+    # ... and back again (a replay restarted): refused as backwards until confirmed
+    gate = OdometryGate(cfg)
+    stamps = [i * S // 10 for i in range(30)] + [i * S // 10 for i in range(40)]
+    reasons = _reasons(gate, stamps)
+    assert reasons[30:34] == ["stamp_backwards"] * 3 + [None]
+    assert sum(r is not None for r in reasons) == 3
+    assert gate.last is not None and gate.last.stamp_ns == stamps[-1]
+
+
+def test_gate_backwards_glitch_and_inconsistent_jumps() -> None:
+    gate = OdometryGate(KeyframeConfig(max_gap_s=2.0, max_speed_mps=60.0,
+                                       jump_confirm_samples=3))
+    # one sample an hour behind, then the stream goes on
+    stamps = [i * S // 10 for i in range(20)]
+    stamps[10] -= 3600 * S
+    assert _reasons(gate, stamps) == [None] * 10 + ["stamp_backwards"] + [None] * 9
+    # jumps that do not agree with each other (random stamps far off) are never adopted
+    gate = OdometryGate(KeyframeConfig(max_gap_s=2.0, jump_confirm_samples=3))
+    rng = np.random.default_rng(0)
+    bad = [int(t) for t in rng.integers(10 * S, DAY, 50)]
+    reasons = _reasons(gate, [0, *bad], [0.0] * 51)
+    assert reasons[0] is None and all(r is not None for r in reasons[1:])
+    assert gate.last is not None and gate.last.stamp_ns == 0
+    # a repeated stamp is a duplicate, not the start of a new stream
+    assert _reasons(gate, [0, 0, 0, S // 10], [0.0] * 4) == ["stamp_backwards"] * 3 + [None]
+
+
+def test_gate_resumed_after_a_future_stamp_reanchors() -> None:
+    # a saved graph whose last keyframe is a day ahead must not refuse all odometry
+    cfg = KeyframeConfig(jump_confirm_samples=5)
+    gate = OdometryGate(cfg, after_ns=DAY)
+    reasons = _reasons(gate, [i * S // 10 for i in range(20)])
+    assert reasons == ["stamp_backwards"] * 4 + [None] * 16
+    assert gate.reanchored is None  # only set by the sample that re-anchored
+    gate = OdometryGate(cfg, after_ns=DAY)
+    _reasons(gate, [i * S // 10 for i in range(5)])
+    assert gate.reanchored is not None and gate.reanchored.backwards
+    assert (gate.reanchored.from_ns, gate.reanchored.to_ns) == (DAY, 4 * S // 10)
+    # a resumed stream that continues after the graph's stamp is accepted at once
+    assert _reasons(OdometryGate(cfg, after_ns=S), [2 * S, 2 * S + 1], [0.0, 0.0]) == [None,
+                                                                            None]
 
 
 def test_gate_position_jump() -> None:
