@@ -449,6 +449,9 @@ class OfflinePipeline:
             self._corrected[1].append(res.corrected)
             for exc in res.failed:
                 self.drop(exc.reason, str(exc))
+            if res.notice:
+                self.counts["odom_reanchors"] += 1
+                log.warning("%s", res.notice)
         t0 = time.perf_counter()
         try:
             results = self.range.on_odom(ev.stamp_ns, ev.pose)

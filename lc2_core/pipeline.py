@@ -132,6 +132,9 @@ class RangeImageStage:
             StampError: out-of-order or jumping odometry (the sample is ignored).
         """
         sample = self.gate.accept(StampedPose(int(stamp_ns), np.asarray(pose, np.float64)))
+        jump = self.gate.reanchored
+        if jump is not None and jump.backwards:
+            self._rewind(sample)
         kf = self.selector.update(sample)
         if kf is None or not kf.is_query:
             return []
@@ -140,6 +143,17 @@ class RangeImageStage:
             self._waiting.append(kf)
             return []
         return [self._pair(kf, scan)]
+
+    def _rewind(self, sample: StampedPose) -> None:
+        """The odometry clock went back (:class:`~lc2_core.keyframes.Reanchor`): keyframes
+        restart at ``sample`` (as in the pose-graph stage); query keyframes still waiting
+        are missed, and held scans stamped after it (the old clock's) are dropped."""
+        self.selector = KeyframeSelector(self._cfg.keyframe)
+        self.missed_keyframes += len(self._waiting)
+        self._waiting.clear()
+        late = [s for s in self._scans if s.stamp_ns > sample.stamp_ns + self._tol_ns]
+        for scan in late:
+            self._scans.remove(scan)
 
     def on_scan(self, stamp_ns: int, points: np.ndarray, ring: np.ndarray | None = None,
                 frame_id: str = "") -> list[RangeImageResult]:
@@ -449,6 +463,8 @@ class OdomResult:
         keyframe: graph index of the keyframe this sample became, or -1.
         loops: held loop-candidate messages this sample let through.
         failed: held messages that turned out to have no keyframe (reason ``no_keyframe``).
+        notice: a warning for the log when this sample re-anchored the odometry clock
+            (what the graph dropped with it), else empty.
     """
 
     stamp_ns: int
@@ -457,6 +473,7 @@ class OdomResult:
     keyframe: int
     loops: list[LoopResult]
     failed: list[StampError]
+    notice: str = ""
 
 
 class PoseGraphStage:
@@ -502,13 +519,17 @@ class PoseGraphStage:
             StampError: out-of-order or jumping odometry (the sample is ignored).
         """
         sample = self.gate.accept(StampedPose(int(stamp_ns), np.asarray(pose, np.float64)))
+        failed: list[StampError] = []
+        jump = self.gate.reanchored
+        notice = "" if jump is None else jump.describe()
+        if jump is not None and jump.backwards:
+            notice += self._rewind(sample, failed)
         kf = self.selector.update(sample)
         self._recent.append((sample, self.selector.travelled_m))
         index = -1
         if kf is not None:
             index = self._add_keyframe(sample)
         loops: list[LoopResult] = []
-        failed: list[StampError] = []
         while self._pending and self._pending[0][0] <= sample.stamp_ns + self._tol_ns:
             stamp, cands = self._pending.popleft()
             try:
@@ -516,7 +537,30 @@ class PoseGraphStage:
             except StampError as exc:
                 failed.append(exc)
         return OdomResult(sample.stamp_ns, self._map_to_odom @ sample.pose, self._map_to_odom,
-                          index, loops, failed)
+                          index, loops, failed, notice)
+
+    def _rewind(self, sample: StampedPose, failed: list[StampError]) -> str:
+        """The odometry clock went back to ``sample`` (a replay restarted, a clock set back,
+        a resumed graph saved with a future stamp): keyframe stamps must increase, so the
+        graph keeps only its keyframes before ``sample`` (and their loops; a new graph when
+        none is), keyframes restart at ``sample`` and held candidates of the old clock fail.
+        Returns what was dropped, for the log."""
+        from lc2_core.posegraph.online import OnlinePoseGraph
+
+        n = len(self.graph)
+        keep = int(np.searchsorted(self.graph.stamps, sample.stamp_ns * 1e-9, side="left"))
+        if keep == 0 and n:
+            self.graph = OnlinePoseGraph(self.graph.cfg, self.graph.stamp_tolerance_s)
+        elif keep < n:
+            self.graph.truncate(keep)
+        self._map_to_odom = self.graph.map_to_odom() if keep else np.eye(4)
+        self.selector = KeyframeSelector(self._cfg.keyframe)
+        self._recent.clear()
+        for stamp, _ in self._pending:
+            failed.append(StampError("no_keyframe", f"loop candidates at {stamp * 1e-9:.6f} s "
+                                     "wait for odometry the clock went back before"))
+        self._pending.clear()
+        return f"; the pose graph dropped its last {n - keep} of {n} keyframes" if keep < n else ""
 
     def on_candidates(self, stamp_ns: int, candidates: list[LoopCandidate]
                       ) -> LoopResult | None:

@@ -162,6 +162,8 @@ class PoseGraphNode(Lc2Node):
             self.tf.sendTransform(tf)
         for exc in res.failed:
             self.diag.dropped(exc.reason, str(exc))
+        if res.notice:
+            self.diag.warn("odom_reanchored", res.notice)
         if res.loops:
             self._publish_loops(res.loops[-1])
 

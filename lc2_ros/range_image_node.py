@@ -80,7 +80,10 @@ class RangeImageNode(Lc2Node):
 
     def _on_odom(self, msg: Odometry) -> None:
         pose = odometry_to_matrix(msg)
-        self._publish(self.stage.on_odom(stamp_to_ns(msg.header.stamp), pose))
+        results = self.stage.on_odom(stamp_to_ns(msg.header.stamp), pose)
+        if self.stage.gate.reanchored is not None:
+            self.diag.warn("odom_reanchored", self.stage.gate.reanchored.describe())
+        self._publish(results)
 
     def _publish(self, results: list[RangeImageResult]) -> None:
         for res in results:

@@ -193,6 +193,15 @@ class OnlinePoseGraph:
             self._process(recheck=True)
         return k
 
+    def truncate(self, n: int) -> None:
+        """Keep the first ``n`` (>= 1) keyframes and their loops: the odometry clock was
+        re-anchored before the others (:class:`lc2_core.pipeline.PoseGraphStage`)."""
+        estimate = self.poses()[:n]
+        self._stamps, self._odom = self._stamps[:n], self._odom[:n]
+        self._loops = [r for r in self._loops if r.keyframe < n]
+        self._edges, self._recheck_cursor, self._reject_streak = {}, 0, 0
+        self._restart(estimate)
+
     def _anchor_factor(self) -> gtsam.PriorFactorPose3:
         return gtsam.PriorFactorPose3(keyframe_key(0), gtsam.Pose3(self._anchor),
                                       anchor_noise(self.cfg))
