@@ -162,3 +162,47 @@ def test_a_bag_without_the_input_topics_is_refused(town: dict, real_data: Path) 
     nav2 = real_data / "nav2_odometry" / "nav2_turtlebot.mcap"
     with pytest.raises(BagError, match="has no topic /points"):
         run_offline(BagInput(nav2), town["cfg"], progress=False)
+
+
+def _glitched_copy(src: Path, dst: Path, topic: str, indices: set[int], shift_ns: int) -> None:
+    """Copy a bag, with the header stamps of the ``indices``-th messages on ``topic`` moved
+    by ``shift_ns`` (a robot clock glitch; the recorder's log times stay)."""
+    from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    with Reader(src) as reader, Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        out = {c.id: w.add_connection(c.topic, c.msgtype, typestore=ts)
+               for c in reader.connections}
+        seen = 0
+        for conn, t, raw in reader.messages():
+            if conn.topic == topic:
+                if seen in indices:
+                    msg = ts.deserialize_cdr(raw, conn.msgtype)
+                    ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec + shift_ns
+                    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+                    raw = ts.serialize_cdr(msg, conn.msgtype)
+                seen += 1
+            w.write(out[conn.id], t, raw)
+
+
+def test_two_odometry_stamps_a_day_ahead_cost_two_samples(town: dict) -> None:
+    from lc2_core.cli.main import main
+    from lc2_core.offline import BagInput, run_offline
+    from lc2_core.posegraph.online import OnlinePoseGraph
+
+    day = 86_400 * 1_000_000_000
+    bag = town["tmp"] / "glitch_bag"
+    _glitched_copy(town["bag"], bag, "/odom", {40, 41}, day)
+    clean = run_offline(BagInput(town["bag"]), town["cfg"], progress=False)
+    out = town["tmp"] / "glitch"
+    assert main(["offline", str(bag), "--db", str(town["db"]), "--config", str(town["config"]),
+                 "--out", str(out), "--no-progress"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    # before the fix: 1 stamp_jump and 112 stamp_backwards, the rest of the drive lost
+    assert summary["drops"] == {"stamp_jump": 2}
+    assert summary["counts"]["odom"] == clean.counts["odom"]
+    assert abs(summary["counts"]["keyframes"] - clean.counts["keyframes"]) <= 1
+    assert summary["counts"]["keyframes"] > 60
+    graph = OnlinePoseGraph.load(out / "graph.npz")  # no future stamp saved to resume from
+    assert graph.stamps.max() <= clean.odom.stamps[-1] + 1e-6
