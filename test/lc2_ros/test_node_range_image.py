@@ -140,13 +140,16 @@ def test_odometry_backwards_and_jumping_is_dropped(ros: Any) -> None:
                                        "keyframe.max_speed_mps": 30.0})
     seq = [(5 * S, 0.0, None), (4 * S, 0.0, "stamp_backwards"), (5 * S, 0.0, "stamp_backwards"),
            (500 * S, 0.0, "stamp_jump"), (5 * S + S // 10, 1.0, None),
-           (5 * S + 2 * S // 10, 90.0, "odom_jump"), (5 * S + 3 * S // 10, 2.0, None)]
+           (5 * S + 2 * S // 10, 90.0, "odom_jump"), (5 * S + 3 * S // 10, 2.0, None),
+           # two stamps a day ahead (a clock glitch) cost two samples, not the run
+           (86_405 * S + 4 * S // 10, 3.0, "stamp_jump"),
+           (86_405 * S + 5 * S // 10, 4.0, "stamp_jump"), (5 * S + 6 * S // 10, 5.0, None)]
     for i, (stamp, x, _) in enumerate(seq):
         od.publish(_odom(stamp, x))
         assert ros.spin_until(lambda i=i: node.diag.snapshot()["inputs"].get("odom", 0) > i)
     drops = node.diag.snapshot()["drops"]
-    assert drops == {"stamp_backwards": 2, "stamp_jump": 1, "odom_jump": 1}
-    assert node.stage.selector.count == 3  # the three good samples are keyframes
+    assert drops == {"stamp_backwards": 2, "stamp_jump": 3, "odom_jump": 1}
+    assert node.stage.selector.count == 4  # the four good samples are keyframes
     bad = _odom(6 * S, 0.0)
     bad.pose.pose.orientation.w = math.nan
     od.publish(bad)
