@@ -143,7 +143,7 @@ class OdometryGate:
         last = self._last
         if last is None:
             if self._after_ns is not None and sample.stamp_ns <= self._after_ns:
-                return self._jump(sample, "stamp_backwards", f"odometry stamp "
+                return self._jump(sample, self._after_ns, "stamp_backwards", f"odometry stamp "
                                   f"{sample.stamp_ns * 1e-9:.6f} s is not after the resumed "
                                   f"graph's last keyframe ({self._after_ns * 1e-9:.6f} s)")
             return self._adopt(sample)
@@ -152,12 +152,13 @@ class OdometryGate:
             raise StampError("stamp_backwards", f"odometry stamp {sample.stamp_ns * 1e-9:.6f} s "
                              "repeats the last one")
         if dt < 0:
-            return self._jump(sample, "stamp_backwards", f"odometry stamp "
+            return self._jump(sample, last.stamp_ns, "stamp_backwards", f"odometry stamp "
                               f"{sample.stamp_ns * 1e-9:.6f} s is not after the last one "
                               f"({last.stamp_ns * 1e-9:.6f} s)")
         if self._max_gap_ns and dt > self._max_gap_ns:
-            return self._jump(sample, "stamp_jump", f"odometry stamp jumped {dt * 1e-9:.3f} s "
-                              f"forward (max_gap_s {self._max_gap_ns * 1e-9:g})")
+            return self._jump(sample, last.stamp_ns, "stamp_jump", f"odometry stamp jumped "
+                              f"{dt * 1e-9:.3f} s forward (max_gap_s "
+                              f"{self._max_gap_ns * 1e-9:g})")
         self._check_speed(last, sample, dt)
         return self._adopt(sample)
 
@@ -166,9 +167,10 @@ class OdometryGate:
         self._last = sample
         return sample
 
-    def _jump(self, sample: StampedPose, reason: str, message: str) -> StampedPose:
-        """A sample off the accepted stream: extend or restart the candidate stream, and adopt
-        it once it is ``jump_confirm_samples`` long."""
+    def _jump(self, sample: StampedPose, from_ns: int, reason: str, message: str
+              ) -> StampedPose:
+        """A sample off the accepted stream (which ends at ``from_ns``): extend or restart the
+        candidate stream, and adopt it once it is ``jump_confirm_samples`` long."""
         cand = self._candidate
         if not (cand and self._continues(cand[-1], sample)):
             cand.clear()
@@ -176,9 +178,7 @@ class OdometryGate:
         if len(cand) < self._confirm:
             raise StampError(reason, f"{message}; adopted as a new clock after "
                              f"{self._confirm} consistent samples ({len(cand)} so far)")
-        ref = self._last.stamp_ns if self._last is not None else self._after_ns
-        self.reanchored = Reanchor(int(ref if ref is not None else cand[0].stamp_ns),
-                                   cand[0].stamp_ns, sample.stamp_ns, len(cand))
+        self.reanchored = Reanchor(from_ns, cand[0].stamp_ns, sample.stamp_ns, len(cand))
         return self._adopt(sample)
 
     def _continues(self, prev: StampedPose, sample: StampedPose) -> bool:

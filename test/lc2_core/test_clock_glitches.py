@@ -74,6 +74,20 @@ def test_two_stamps_a_day_ahead_cost_two_keyframes() -> None:
     assert queries == _graph_ns(pg)  # both stages have the same keyframes
 
 
+def test_a_glitch_longer_than_the_confirmation_is_undone_when_the_clock_returns() -> None:
+    # 8 samples a day ahead: adopted at the 5th, then the true clock is adopted back
+    n = 5
+    stamps = [T0 + i * S // 10 + (DAY if 40 <= i < 48 else 0) for i in range(120)]
+    pg, queries, drops, notices = _feed(stamps, [float(i) for i in range(120)],
+                                        _cfg(jump_confirm_samples=n))
+    assert drops == {"stamp_jump": n - 1, "stamp_backwards": n - 1}
+    assert len(notices) == 2 and "dropped its last 4 of 44 keyframes" in notices[1]
+    graph = _graph_ns(pg)
+    assert max(graph) == stamps[-1] and np.all(np.diff(graph) > 0)
+    assert len(graph) == 120 - 2 * (n - 1) - 4  # the adopted future samples are undone
+    assert queries[-len(graph) + 40:] == graph[40:]
+
+
 def test_replay_restart_is_reanchored_alike_in_both_stages() -> None:
     # a replay restarted after 6 s: the same drive again from its first stamp
     n = 5
@@ -92,25 +106,32 @@ def test_replay_restart_is_reanchored_alike_in_both_stages() -> None:
 
 
 def test_resume_from_a_graph_saved_with_a_future_stamp(tmp_path: Path) -> None:
-    # a graph saved by an older version: its last keyframe took a stamp a day ahead
+    # a graph saved by an older version: its last keyframe took a stamp a day ahead; 25
+    # geotag loops (3 m off the odometry) bootstrap it, so it holds accepted loops
     cfg = _cfg()
     legacy = OnlinePoseGraph(cfg.pose_graph, cfg.keyframe.stamp_tolerance_s)
-    for i in range(10):
+    for i in range(25):
         legacy.add_keyframe((T0 + i * S // 10) * 1e-9, yaw_matrix(0.0, (float(i), 0.0, 0.0)))
-        legacy.add_loop(LoopCandidate((T0 + i * S // 10) * 1e-9, i, i, float(i), 0.0, 0.0))
-    legacy.add_keyframe((T0 + DAY) * 1e-9, yaw_matrix(0.0, (10.0, 0.0, 0.0)))
+        legacy.add_loop(LoopCandidate((T0 + i * S // 10) * 1e-9, i, i, float(i), 3.0, 0.0))
+    legacy.add_keyframe((T0 + DAY) * 1e-9, yaw_matrix(0.0, (25.0, 0.0, 0.0)))
+    accepted = sum(r.status == 1 for r in legacy.loops)
+    assert accepted >= 20
     legacy.save(tmp_path / "graph.npz")
     loaded = OnlinePoseGraph.load(tmp_path / "graph.npz", cfg.pose_graph)
+    kept = loaded.poses()[:25]
     n = cfg.keyframe.jump_confirm_samples
-    stamps = [T0 + (10 + i) * S // 10 for i in range(20)]
-    pg, _queries, drops, notices = _feed(stamps, [10.0 + i for i in range(20)], cfg, loaded)
+    stamps = [T0 + (25 + i) * S // 10 for i in range(20)]
+    pg, _queries, drops, notices = _feed(stamps, [25.0 + i for i in range(20)], cfg, loaded)
     assert drops == {"stamp_backwards": n - 1}  # not every sample, for good
-    assert len(notices) == 1 and "dropped its last 1 of 11 keyframes" in notices[0]
+    assert len(notices) == 1 and "dropped its last 1 of 26 keyframes" in notices[0]
     graph = _graph_ns(pg)
-    assert graph[:10] == [T0 + i * S // 10 for i in range(10)]
-    assert graph[10:] == stamps[n - 1:] and max(graph) < T0 + DAY
-    assert len(pg.graph.loops) == 10  # the kept keyframes keep their loops
+    assert graph[:25] == [T0 + i * S // 10 for i in range(25)]
+    assert graph[25:] == stamps[n - 1:] and max(graph) < T0 + DAY
+    # the kept keyframes keep their accepted loops and the correction (3 m north)
+    assert sum(r.status == 1 for r in pg.graph.loops) == accepted
+    np.testing.assert_allclose(pg.corrected_keyframes()[:25, :3, 3], kept[:, :3, 3], atol=0.05)
+    assert abs(pg.map_to_odom[1, 3] - 3.0) < 0.1
     pg.graph.save(tmp_path / "again.npz")
     again = PoseGraphStage(cfg, OnlinePoseGraph.load(tmp_path / "again.npz", cfg.pose_graph))
-    again.on_odom(stamps[-1] + S // 10, yaw_matrix(0.0, (30.0, 0.0, 0.0)))
+    again.on_odom(stamps[-1] + S // 10, yaw_matrix(0.0, (45.0, 0.0, 0.0)))
     assert len(again.graph) == len(graph) + 1
