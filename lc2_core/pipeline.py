@@ -42,6 +42,14 @@ pairs each query keyframe with the held scan nearest to its stamp within
 wait for their odometry; a query keyframe waits for its scan until a later scan shows that
 none will come (counted in ``missed_keyframes``).
 
+Clock changes: both stages gate odometry with the same
+:class:`~lc2_core.keyframes.OdometryGate`, so a clock jump confirmed by
+``keyframe.jump_confirm_samples`` samples re-anchors both at the same sample. Going forward
+the keyframes simply continue; going back (a replay restarted, a clock set back, a graph
+saved with a future stamp) both restart keyframe selection at that sample and the pose
+graph keeps only its keyframes before it, since keyframe stamps must increase
+(:attr:`OdomResult.notice` says what was dropped).
+
 Errors: odometry out of order raises :class:`~lc2_core.errors.StampError` (with a
 ``reason``); unusable arrays raise :class:`~lc2_core.errors.ProjectionError` or
 :class:`~lc2_core.model.errors.ModelError`. A stage's state is unchanged by a call that
