@@ -148,6 +148,7 @@
       wait_subscribers_s: 0.0  # Before replaying, wait up to this long for a subscriber on every topic; 0 = do not wait. [>= 0.0]
       discovery_period_s: 0.5  # Record: how often the graph is polled for the requested topics. [> 0.0]
       record_qos_depth: 0  # History depth of record subscriptions; 0 = keep all, so a burst is never overwritten before it is written. [>= 0, <= 1000000]
+      record_flush_s: 1.0  # Record: the open MCAP chunk is written and flushed to disk at least this often, so a crashed recorder loses at most about this much. [> 0.0, <= 60.0]
     sim:  # Synthetic town and sessions (lc2 sim): world, trajectories, LiDAR, odometry, GNSS.
       seed: 0  # Seed of the town and every session (same seed -> identical data). [>= 0]
       sessions: [day1, day2, night]  # Sessions to drive; a name containing 'night' is a night session.

@@ -20,6 +20,11 @@ registered from the definition the bag carries (mcap schemas, sqlite3
 definition for known types, because recorders sometimes store truncated definitions (the
 talker ``.db3`` stores ``rcl_interfaces/msg/Log`` as just ``uint8 level``). Topics whose type
 is still unknown are skipped by a decoding read, with one warning naming them.
+
+An ``.mcap`` file that does not end with the MCAP magic was never closed (its recorder was
+killed): it is salvaged with :func:`lc2_core.bagrepair.recover_bag` into a temporary copy
+holding every intact message, with one warning saying how much was lost; :attr:`Bag.recovered`
+records it. ``lc2 bag recover`` writes such a copy for good.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ from typing import Any, NamedTuple
 
 import yaml
 
+from lc2_core.bagrepair import RecoverResult, mcap_is_complete, recover_bag
 from lc2_core.errors import BagError
 
 __all__ = [
@@ -197,6 +203,7 @@ class Bag:
         self.end_ns = 0
         self.message_count = 0
         self.typestore: Any = None
+        self.recovered: dict[Path, RecoverResult] = {}
 
     # -- lifecycle -------------------------------------------------------------------------
     def open(self) -> Bag:
@@ -210,8 +217,9 @@ class Bag:
         try:
             self.files, self.storage, self.compression = _storage_files(
                 self.path, Path(self._tmp.name))
+            self.recovered = {}
             for f in self.files:
-                reader = Reader(f)
+                reader = Reader(self._readable(f))
                 reader.open()
                 self._readers.append(reader)
             self.typestore = self._typestore_arg or get_typestore(Stores.ROS2_JAZZY)
@@ -222,6 +230,19 @@ class Bag:
                 raise
             raise BagError(f"cannot read bag {self.path}: {exc}") from exc
         return self
+
+    def _readable(self, f: Path) -> Path:
+        """``f``, or a salvaged copy of it when it is an MCAP file its writer never closed."""
+        if f.suffix != ".mcap" or mcap_is_complete(f):
+            return f
+        assert self._tmp is not None
+        rec = recover_bag(f, Path(self._tmp.name) / f"recovered-{len(self.recovered)}")
+        self.recovered[f] = rec
+        log.warning("%s was never closed (its recorder died?): reading the %d messages that "
+                    "survive, %d bytes at its end cut off (%s); `lc2 bag recover` writes a "
+                    "repaired copy", f, rec.total, rec.lost_bytes,
+                    "; ".join(n.split("; ", 1)[-1] for n in rec.notes) or "complete")
+        return rec.mcap
 
     def close(self) -> None:
         """Close the storage files and remove decompressed copies."""

@@ -361,6 +361,9 @@ class BagsConfig:
     record_qos_depth: int = _p(0, "History depth of record subscriptions; 0 = keep all, so a "
                                "burst is never overwritten before it is written.",
                                ge=0, le=1000000)
+    record_flush_s: float = _p(1.0, "Record: the open MCAP chunk is written and flushed to "
+                               "disk at least this often, so a crashed recorder loses at "
+                               "most about this much.", gt=0.0, le=60.0)
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,11 @@ subscription adapts to the publishers it finds, like ``ros2 bag record``: reliab
 publisher is best-effort, transient-local when every publisher is (so latched topics such
 as ``/tf_static`` are caught), and the publishers' offered QoS is stored in the bag.
 
+The open MCAP chunk is written and flushed (``fsync``) every ``flush_period_s``
+(:func:`lc2_core.bagrepair.flush_chunk`), so a recorder killed outright (``kill -9``, power
+loss) leaves a file whose messages up to about that long before the crash survive;
+:class:`lc2_core.bagio.Bag` reads such a file and ``lc2 bag recover`` repairs it.
+
 The writer is closed on every exit path: :func:`record` returns when ``should_stop`` says
 so (the CLI sets it from SIGINT / SIGTERM), first draining messages already received, then
 closing the bag so that its index and ``metadata.yaml`` are complete and nothing received
@@ -28,6 +33,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
 from lc2_core.bagio import normalize_topic
+from lc2_core.bagrepair import flush_chunk
 from lc2_core.config import BagsConfig
 from lc2_core.errors import BagError
 from lc2_ros.replay import message_class, qos_profile
@@ -49,19 +55,22 @@ class RecordOptions:
             overwrites a burst that arrives faster than it is written).
         reliable: subscribe reliably unless a publisher offers only best effort.
         discovery_period_s: how often the graph is polled for topics not yet subscribed.
+        flush_period_s: how often the open chunk is written and flushed to disk.
     """
 
     topics: tuple[str, ...]
     qos_depth: int = 0
     reliable: bool = True
     discovery_period_s: float = 0.5
+    flush_period_s: float = 1.0
 
     @classmethod
     def from_config(cls, bags: BagsConfig, topics: Iterable[str],
                     **overrides: Any) -> RecordOptions:
         """Options from the ``bags`` config section, with keyword overrides."""
         base = {"qos_depth": bags.record_qos_depth, "reliable": bags.reliable,
-                "discovery_period_s": bags.discovery_period_s}
+                "discovery_period_s": bags.discovery_period_s,
+                "flush_period_s": bags.record_flush_s}
         return cls(topics=tuple(topics), **{**base, **overrides})
 
 
@@ -151,6 +160,7 @@ class Recorder:
         self._closed = False
         self.discover()
         self._timer = node.create_timer(options.discovery_period_s, self.discover)
+        self._flush_timer = node.create_timer(options.flush_period_s, self.flush)
 
     @property
     def pending(self) -> list[str]:
@@ -165,6 +175,11 @@ class Recorder:
         for topic in pending:
             if types := graph.get(topic):
                 self._subscribe(topic, types[0])
+
+    def flush(self) -> None:
+        """Write what arrived since the last flush to the file and ``fsync`` it."""
+        if not self._closed:
+            flush_chunk(self._writer)
 
     def _subscribe(self, topic: str, msgtype: str) -> None:
         cls = message_class(msgtype)
@@ -204,6 +219,7 @@ class Recorder:
             return self.result
         self._closed = True
         self.node.destroy_timer(self._timer)
+        self.node.destroy_timer(self._flush_timer)
         for sub in self._subs.values():
             self.node.destroy_subscription(sub)
         self._writer.close()

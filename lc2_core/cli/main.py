@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "launch": "lc2_ros.cli_launch",
     "replay": "lc2_ros.cli_replay",
     "record": "lc2_ros.cli_record",
+    "bag": "lc2_core.cli.bag_cmd",
     "offline": "lc2_core.cli.offline_cmd",
 }
 

@@ -171,3 +171,90 @@ def test_record_signal_leaves_a_complete_bag(rclpy_context, tmp_path, sig):
         assert bag.topics["/lc2_test/chatter"].count == 300
         got = [m.payload for m in bag.messages(decode=False)]
     assert [deserialize_message(b, String).data for b in got] == sent
+
+
+def test_record_kill9_loses_at_most_the_last_flush(rclpy_context, tmp_path, capsys):
+    """A real ``lc2 record`` killed with SIGKILL mid-recording: its folder (no metadata.yaml,
+    an .mcap without index or footer) reads with everything older than ~1 s (the flush
+    period), through ``lc2 offline``'s reader and ``lc2 replay --info``; ``lc2 bag recover``
+    writes a complete bag of the same messages."""
+    import numpy as np
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from sensor_msgs.msg import PointCloud2
+
+    from lc2_core.bagio import Bag
+    from lc2_core.cli.main import main
+    from lc2_core.offline import BagInput, OdomEvent, ScanEvent
+    from lc2_ros.conversions import array_to_cloud, make_header, matrix_to_odometry
+    from lc2_ros.replay import qos_profile
+
+    out = tmp_path / "crashed"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lc2_core.cli", "record", "--topics", "/lc2_crash/points",
+         "/lc2_crash/odom", "--out", str(out)], cwd=ROOT, env=dict(os.environ),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    node = rclpy.create_node("lc2_test_crash_talker", context=rclpy_context)
+    sent: list[tuple[float, str, int]] = []  # (monotonic time, topic, stamp)
+    rng = np.random.default_rng(0)
+    try:
+        pubs = {t: node.create_publisher(cls, t, qos_profile(10, True)) for t, cls in
+                (("/lc2_crash/points", PointCloud2), ("/lc2_crash/odom", Odometry))}
+        deadline = time.monotonic() + 30
+        while any(p.get_subscription_count() == 0 for p in pubs.values()):
+            assert time.monotonic() < deadline, "recorder never subscribed"
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.02)
+        start = time.monotonic()
+        i = 0
+        while time.monotonic() - start < 2.5:  # odometry at 50 Hz, a cloud every fifth
+            stamp = 10**9 + i * 20_000_000
+            pose = np.eye(4)
+            pose[0, 3] = 0.1 * i
+            pubs["/lc2_crash/odom"].publish(
+                matrix_to_odometry(pose, make_header(stamp, "map"), "base_link"))
+            sent.append((time.monotonic(), "/lc2_crash/odom", stamp))
+            if i % 5 == 0:
+                cloud = np.zeros(2000, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+                for axis in "xyz":
+                    cloud[axis] = rng.uniform(-20, 20, 2000)
+                pubs["/lc2_crash/points"].publish(
+                    array_to_cloud(cloud, make_header(stamp, "lidar")))
+                sent.append((time.monotonic(), "/lc2_crash/points", stamp))
+            i += 1
+            time.sleep(0.02)
+        killed_at = time.monotonic()
+        proc.kill()  # SIGKILL: no handler, no close, no footer
+        proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        node.destroy_node()
+    assert proc.returncode == -signal.SIGKILL
+    assert not (out / "metadata.yaml").exists()
+    old = [(t, s) for m, t, s in sent if m < killed_at - 1.5]
+    with Bag(out) as bag:
+        got = [(m.topic, m.payload.header.stamp.sec * 10**9 + m.payload.header.stamp.nanosec)
+               for m in bag.messages()]
+        assert list(bag.recovered) == [out / "crashed.mcap"]
+    per_topic = {t: [s for tt, s in got if tt == t] for t in pubs}
+    for topic in pubs:  # an intact, in-order prefix of what was sent, with all the old part
+        want = [s for _, tt, s in sent if tt == topic]
+        assert per_topic[topic] == want[:len(per_topic[topic])]
+        assert len(per_topic[topic]) >= sum(1 for tt, _ in old if tt == topic) > 0
+    # lc2 offline's reader decodes the same scans and odometry
+    events = list(BagInput(out, points_topic="/lc2_crash/points",
+                           odom_topic="/lc2_crash/odom").events())
+    assert sum(isinstance(e, ScanEvent) for e in events) == len(per_topic["/lc2_crash/points"])
+    assert sum(isinstance(e, OdomEvent) for e in events) == len(per_topic["/lc2_crash/odom"])
+    assert all(e.points.shape == (2000, 3) for e in events if isinstance(e, ScanEvent))
+    fixed = tmp_path / "fixed"
+    assert main(["bag", "recover", str(out), "--out", str(fixed)]) == 0
+    assert (fixed / "metadata.yaml").exists()
+    capsys.readouterr()
+    assert main(["replay", "--info", str(fixed)]) == 0
+    info = capsys.readouterr().out
+    assert f"{len(got)} messages" in info and "/lc2_crash/odom" in info
+    with Bag(fixed) as bag:
+        assert bag.recovered == {} and bag.message_count == len(got)
