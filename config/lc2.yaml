@@ -58,6 +58,7 @@
       radius_m: 0.0  # Only geotags within this radius of a position prior; 0 = off. [>= 0.0]
       query_crops: 2  # FoV crops per LiDAR query (yaws 360/n apart from the camera's); each database entry meets the query through its best crop. 2 = ahead and behind (a street is driven both ways); 1 = only the camera yaw. Used by the nodes, lc2 offline and lc2 eval. [>= 1, <= 64]
       query_jitter_deg: 0.0  # Each query crop also at +- this yaw (3 crops per query_crops, 3x the encoder time): the query's heading relative to the image is not exact (lanes, curves); 5 gave +0.015 / +0.019 top-1 on the benchmark, +0 / +0.005 on the validation town, nothing online (README). 0 = no extra crops. [>= 0.0, <= 45.0]
+      min_valid_fraction: 0.05  # A LiDAR query's range image with fewer valid pixels (finite, range > 0) than this fraction is not encoded and sends no query (dropped as sparse_range_image); simulated scans of every sensor preset hold 0.50-0.97, a real OS1-128 scan 0.78. 0 = no check. [>= 0.0, <= 1.0]
     keyframe:  # Which scans become keyframes.
       distance_m: 1.0  # Travelled distance between keyframes. [>= 0.0]
       time_s: 0.0  # Also a keyframe after this much time; 0 = distance only. [>= 0.0]

@@ -181,6 +181,12 @@ class RetrievalConfig:
                                  "+0.015 / +0.019 top-1 on the benchmark, +0 / +0.005 on the "
                                  "validation town, nothing online (README). 0 = no extra crops.",
                                  ge=0.0, le=45.0)
+    min_valid_fraction: float = _p(0.05, "A LiDAR query's range image with fewer valid "
+                                   "pixels (finite, range > 0) than this fraction is not "
+                                   "encoded and sends no query (dropped as "
+                                   "sparse_range_image); simulated scans of every sensor "
+                                   "preset hold 0.50-0.97, a real OS1-128 scan 0.78. "
+                                   "0 = no check.", ge=0.0, le=1.0)
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,7 @@ __all__ = [
     "ProjectionError",
     "RegistrationError",
     "SimError",
+    "SparseQueryError",
     "StampError",
     "TrajectoryError",
 ]
@@ -56,6 +57,22 @@ class StampError(Lc2Error, ValueError):
     def __init__(self, reason: str, message: str) -> None:
         super().__init__(message)
         self.reason = reason
+
+
+class SparseQueryError(Lc2Error, ValueError):
+    """A query range image has too few valid pixels to describe a place, so it is not encoded
+    (an all-zero or empty image would still give a unit descriptor, hence candidates).
+
+    Attributes:
+        reason: ``sparse_range_image`` (the nodes' and ``lc2 offline``'s drop reason).
+        valid_fraction: the image's fraction of finite pixels with a positive range.
+    """
+
+    reason = "sparse_range_image"
+
+    def __init__(self, message: str, valid_fraction: float) -> None:
+        super().__init__(message)
+        self.valid_fraction = valid_fraction
 
 
 class BagError(Lc2Error, ValueError):

@@ -44,8 +44,12 @@ none will come (counted in ``missed_keyframes``).
 
 Errors: odometry out of order raises :class:`~lc2_core.errors.StampError` (with a
 ``reason``); unusable arrays raise :class:`~lc2_core.errors.ProjectionError` or
-:class:`~lc2_core.model.errors.ModelError`. A stage's state is unchanged by a call that
-raised, so a caller may count the drop and go on.
+:class:`~lc2_core.model.errors.ModelError`. Queries are checked before they are scored: a
+range image with too few valid pixels raises :class:`~lc2_core.errors.SparseQueryError`
+(``retrieval.min_valid_fraction``), a descriptor that is not a finite unit vector
+:class:`~lc2_core.database.DescriptorError`; both carry the ``reason`` the nodes count.
+A stage's state is unchanged by a call that raised, so a caller may count the drop and go
+on.
 """
 
 from __future__ import annotations
@@ -59,7 +63,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from lc2_core.config import Config
-from lc2_core.errors import ProjectionError, StampError
+from lc2_core.errors import ProjectionError, SparseQueryError, StampError
 from lc2_core.keyframes import Keyframe, KeyframeSelector, OdometryGate, StampedPose
 from lc2_core.projection import project, unproject
 from lc2_core.sensors import lidar_from_config
@@ -245,8 +249,20 @@ class EncoderStage:
 
     def encode_range(self, range_image: np.ndarray) -> np.ndarray:
         """(H, W) range image in metres -> (C, D) descriptors of its C camera-FoV crops
-        (``retrieval.query_crops`` and ``query_jitter_deg``, :func:`crop_offsets_deg`)."""
+        (``retrieval.query_crops`` and ``query_jitter_deg``, :func:`crop_offsets_deg`).
+
+        Raises:
+            SparseQueryError: fewer valid pixels (finite, range > 0) than
+                ``retrieval.min_valid_fraction``: an empty image would still give unit
+                descriptors, hence candidates.
+        """
         cam, r = self._cfg.camera, self._cfg.retrieval
+        img = np.asarray(range_image)
+        valid = float(np.count_nonzero(np.isfinite(img) & (img > 0))) / max(img.size, 1)
+        if valid < r.min_valid_fraction:
+            raise SparseQueryError(f"range image has {valid:.1%} valid pixels, fewer than "
+                                   f"retrieval.min_valid_fraction {r.min_valid_fraction:.1%}",
+                                   valid)
         return self.model.range_encoder.encode(self.model.prepare_range_crops(
             range_image, cam.hfov_deg, cam.yaw_deg, r.query_crops, r.query_jitter_deg))
 
@@ -380,6 +396,18 @@ class RetrievalStage:
             regs[i] = reg
         return out, regs
 
+    def check(self, descriptor: np.ndarray) -> np.ndarray:
+        """A query descriptor ((D,) or (C, D)) as float32 rows, once it passes the checks
+        every query meets (a caller that queues descriptors checks them on arrival).
+
+        Raises:
+            DatabaseError: wrong dimension. DescriptorError: NaN / inf, or a row that is
+                not a unit vector (:func:`~lc2_core.database.check_queries`).
+        """
+        from lc2_core.database import check_queries
+
+        return check_queries(descriptor, self.db.dim)
+
     def query(self, descriptor: np.ndarray) -> list[Candidate]:
         """Candidates of one query, best first (``retrieval.top_k``,
         ``retrieval.max_distance``).
@@ -389,7 +417,7 @@ class RetrievalStage:
                 database entry is then ranked by its distance to the nearest crop.
 
         Raises:
-            DatabaseError: wrong dimension or non-finite values.
+            DatabaseError: wrong dimension. DescriptorError: as :meth:`check`.
         """
         from lc2_core.database import best_of_rows, candidates, search
 

@@ -15,7 +15,8 @@ loaded is one fatal error naming the directory. The core is
 
 Dropped inputs (by reason in ``/diagnostics``): ``wrong_encoding``, ``wrong_image_size``,
 ``malformed_image`` (data length / step), ``bad_image`` (e.g. NaN in a disparity the model
-refuses).
+refuses), ``sparse_range_image`` (a range image with fewer valid pixels than
+``retrieval.min_valid_fraction``: no descriptor, hence no query, is sent).
 """
 
 from __future__ import annotations

@@ -34,7 +34,10 @@ model's encoder; a failure is one fatal error naming the directory. ``database.p
 set``): a new database is loaded first and swapped in only when it loads, so a path that
 does not exist is refused (counted as ``bad_parameter``) and the node keeps serving.
 
-Dropped inputs: ``wrong_encoding``, ``wrong_descriptor_dim``, ``bad_descriptor``.
+Dropped inputs: ``wrong_encoding``, ``wrong_descriptor_dim``, ``bad_descriptor`` (malformed,
+NaN / inf), ``descriptor_not_unit`` (a row that is not L2-normalised: scaled, overflowing or
+all zero; it would score meaningless distances). A descriptor is checked on arrival, before
+it waits for its range image.
 """
 
 from __future__ import annotations
@@ -130,6 +133,7 @@ class RetrievalNode(Lc2Node):
             desc = image_to_array(msg).reshape(msg.height, dim)
         except MessageError as exc:
             raise InputDropped("bad_descriptor", str(exc)) from None
+        desc = self.stage.check(desc)
         stamp = stamp_to_ns(msg.header.stamp)
         if self.stage.registers and stamp not in self._ranges:
             self._waiting[stamp] = (time.monotonic(), msg.header.stamp, desc)

@@ -11,6 +11,7 @@ from __future__ import annotations
 from lc2_core.database.errors import (
     DatabaseError,
     DepthPluginError,
+    DescriptorError,
     EncoderMismatchError,
     IntegrityError,
     SourceError,
@@ -20,6 +21,7 @@ from lc2_core.database.search import (
     SearchResult,
     best_of_rows,
     candidates,
+    check_queries,
     index_spec,
     search,
 )
@@ -43,6 +45,7 @@ __all__ = [
     "Database",
     "DatabaseError",
     "DepthPluginError",
+    "DescriptorError",
     "EncoderInfo",
     "EncoderMismatchError",
     "IntegrityError",
@@ -53,6 +56,7 @@ __all__ = [
     "append_database",
     "best_of_rows",
     "candidates",
+    "check_queries",
     "create_database",
     "index_spec",
     "load_database",

@@ -7,6 +7,7 @@ from lc2_core.errors import Lc2Error
 __all__ = [
     "DatabaseError",
     "DepthPluginError",
+    "DescriptorError",
     "EncoderMismatchError",
     "IntegrityError",
     "SourceError",
@@ -19,6 +20,21 @@ class DatabaseError(Lc2Error, ValueError):
 
 class IntegrityError(DatabaseError):
     """A database file does not match its manifest (checksum, size, shape, count)."""
+
+
+class DescriptorError(DatabaseError):
+    """A query descriptor cannot be scored: NaN / inf, or not a unit vector (scaled,
+    overflowing, all zero), which would give meaningless distances (x100 gave 0.0 to any
+    entry).
+
+    Attributes:
+        reason: ``bad_descriptor`` (not finite) or ``descriptor_not_unit``: the nodes'
+            drop reasons.
+    """
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 class EncoderMismatchError(DatabaseError):

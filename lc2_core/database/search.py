@@ -9,6 +9,13 @@ Exact search is a matrix product plus top-k in torch: here it beat faiss' flat i
 DESIGN.md), and it is exact by construction. The ANN indexes are faiss
 ``IndexIVFFlat`` / ``IndexHNSWFlat`` with the inner-product metric, serialised beside the
 arrays (see :mod:`lc2_core.database.store`).
+
+Queries are checked before they are scored (:func:`check_queries`): a descriptor that is
+not finite, or not a unit vector within the database's own tolerance (scaled, overflowing,
+all zero: x100 the true one used to score distance 0.0 against arbitrary entries), is
+refused with a :class:`~lc2_core.database.errors.DescriptorError`, never renormalised: every
+lc2 encoder normalises its output, so another norm means the vector did not come from the
+encoder paired with the database and its direction cannot be trusted either.
 """
 
 from __future__ import annotations
@@ -23,8 +30,8 @@ from typing import Any
 import numpy as np
 
 from lc2_core.config import DatabaseConfig, RetrievalConfig
-from lc2_core.database.errors import DatabaseError
-from lc2_core.database.store import Database
+from lc2_core.database.errors import DatabaseError, DescriptorError
+from lc2_core.database.store import UNIT_TOL, Database
 
 __all__ = [
     "Candidate",
@@ -32,6 +39,7 @@ __all__ = [
     "best_of_rows",
     "build_index",
     "candidates",
+    "check_queries",
     "exact_search",
     "index_spec",
     "read_index_file",
@@ -83,14 +91,28 @@ def similarity_to_distance(scores: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(np.float32(0), np.float32(2) - np.float32(2) * s))
 
 
-def _as_queries(queries: np.ndarray, dim: int) -> np.ndarray:
+def check_queries(queries: np.ndarray, dim: int) -> np.ndarray:
+    """Query descriptors as a contiguous (Q, dim) float32 array, once they pass the checks.
+
+    Raises:
+        DatabaseError: wrong shape.
+        DescriptorError: NaN / inf (``reason`` ``bad_descriptor``), or a row whose norm
+            is not 1 within ``UNIT_TOL`` (``descriptor_not_unit``; computed in float64,
+            so values near the float32 limit cannot overflow into a false 1).
+    """
     q = np.asarray(queries, dtype=np.float32)
     if q.ndim == 1:
         q = q[None]
     if q.ndim != 2 or q.shape[1] != dim:
         raise DatabaseError(f"queries must be (Q, {dim}) or ({dim},), got {q.shape}")
     if not np.isfinite(q).all():
-        raise DatabaseError("queries contain NaN or inf")
+        raise DescriptorError("bad_descriptor", "queries contain NaN or inf")
+    norms = np.linalg.norm(q.astype(np.float64), axis=1)
+    if (bad := np.abs(norms - 1.0) > UNIT_TOL).any():
+        i = int(np.flatnonzero(bad)[0])
+        raise DescriptorError("descriptor_not_unit", f"query row {i} is not a unit vector "
+                              f"(norm {norms[i]:.6g}); descriptors must be L2-normalised "
+                              "(as the encoder makes them)")
     return np.ascontiguousarray(q)
 
 
@@ -189,7 +211,7 @@ def search(db: Database, queries: np.ndarray, k: int, *, prior_xy: np.ndarray | 
     Args:
         db: a loaded database.
         queries: (Q, D) or (D,) float32 unit descriptors (from the encoder paired with the
-            database's).
+            database's); checked by :func:`check_queries`.
         k: candidates per query.
         prior_xy: position guess in the map frame (x, y), one for all queries or (Q, 2);
             with ``radius_m`` > 0 only entries within that horizontal radius are searched
@@ -199,8 +221,11 @@ def search(db: Database, queries: np.ndarray, k: int, *, prior_xy: np.ndarray | 
 
     Returns:
         :class:`SearchResult` with ``k`` columns (padded with -1 / inf).
+
+    Raises:
+        DatabaseError: wrong shape or ``k`` < 1; DescriptorError: see :func:`check_queries`.
     """
-    q = _as_queries(queries, db.dim)
+    q = check_queries(queries, db.dim)
     if k < 1:
         raise DatabaseError(f"k must be >= 1, got {k}")
     nq = q.shape[0]

@@ -53,6 +53,7 @@ from lc2_core.io import atomic_open, atomic_write_json
 __all__ = [
     "FORMAT",
     "GEOTAG_COLUMNS",
+    "UNIT_TOL",
     "VERSION",
     "Database",
     "EncoderInfo",
@@ -72,7 +73,8 @@ VERSION = 1
 GEOTAG_COLUMNS = ("stamp", "lat", "lon", "alt", "x", "y", "z", "yaw")
 _OWNED = re.compile(r"^(p\d{4}-[0-9a-f]{8}-(descriptors|geotags|names|structure)\.npy"
                     r"|index-(ivf|hnsw)-[0-9a-f]{8}\.faiss)$")
-_UNIT_TOL = 1e-3
+#: Largest deviation of a descriptor norm from 1 (stored parts and queries alike).
+UNIT_TOL = 1e-3
 _LOCK = ".lc2-writer.lock"
 
 
@@ -157,7 +159,7 @@ class PartData:
         if not np.isfinite(d).all():
             raise DatabaseError(f"part {self.name!r}: descriptors contain NaN or inf")
         norms = np.linalg.norm(d, axis=1)
-        if np.abs(norms - 1).max() > _UNIT_TOL:
+        if np.abs(norms - 1).max() > UNIT_TOL:
             raise DatabaseError(f"part {self.name!r}: descriptors are not L2-normalised "
                                 f"(norms {norms.min():.4f}..{norms.max():.4f})")
         if not np.isfinite(g[:, 4:6]).all():
@@ -784,7 +786,7 @@ def verify_database(path: str | Path) -> VerifyReport:
     except DatabaseError as exc:
         return VerifyReport(path, 0, [str(exc)], [])
     norms = np.linalg.norm(db.descriptors, axis=1)
-    bad = ~np.isfinite(norms) | (np.abs(norms - 1) > _UNIT_TOL)
+    bad = ~np.isfinite(norms) | (np.abs(norms - 1) > UNIT_TOL)
     if bad.any():
         problems.append(f"{int(bad.sum())} descriptors are not finite unit vectors "
                         f"(first: entry {int(np.flatnonzero(bad)[0])})")

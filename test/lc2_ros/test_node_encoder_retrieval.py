@@ -316,3 +316,36 @@ def test_retrieval_node_without_structure_does_not_register(
         parameter_overrides=_params(tiny_model_dir, tiny_database,
                                     **{"registration.enabled": True})))
     assert not node.stage.registers
+
+
+def test_nodes_refuse_sparse_images_and_non_unit_descriptors(
+        ros: Any, tiny_model_dir: Path, tiny_database: Path) -> None:
+    """An all-zero range image sends no query (encoder: ``sparse_range_image``); a true
+    descriptor x100 or all 3e38 is not scored (retrieval: ``descriptor_not_unit``) - before,
+    both reached the search and x100 matched arbitrary entries at distance 0.0."""
+    enc = ros.add(EncoderNode(context=ros.context, namespace=ros.ns,
+                              parameter_overrides=_params(tiny_model_dir)))
+    ret = ros.add(RetrievalNode(context=ros.context, namespace=ros.ns,
+                                parameter_overrides=_params(tiny_model_dir, tiny_database)))
+    descs = ros.collect(Image, "lc2/descriptor")
+    out = ros.collect(PointCloud2, "lc2/loop_candidates")
+    ranges = ros.publisher(Image, "lc2/range_image")
+    header = make_header(S, "os_lidar")
+    ranges.publish(array_to_image(np.zeros((64, 1024), np.float32), header, "32FC1"))
+    sparse = _range_image()
+    sparse[:, 40:] = 0.0  # 3% of the pixels hold a return
+    ranges.publish(array_to_image(sparse, header, "32FC1"))
+    assert ros.spin_until(lambda: enc.diag.snapshot()["drops"].get("sparse_range_image") == 2)
+    ros.spin_for(0.3)
+    assert descs == [] and out == []
+    true = ret.stage.db.descriptors[5]
+    pub = ros.publisher(Image, "lc2/descriptor")
+    for bad in (true * 100, np.full(64, 3e38, np.float32)):
+        pub.publish(array_to_image(bad.reshape(1, -1).astype(np.float32), header, "32FC1"))
+    assert ros.spin_until(lambda: ret.diag.snapshot()["drops"].get("descriptor_not_unit") == 2)
+    ros.spin_for(0.3)
+    assert [m for m in out if m.width] == []  # nothing scored
+    # a normal image still goes through both nodes
+    ranges.publish(array_to_image(_range_image(), make_header(2 * S, "os_lidar"), "32FC1"))
+    assert ros.spin_until(lambda: len(out) == 1)
+    assert out[0].width == Config().retrieval.top_k

@@ -306,3 +306,27 @@ def test_db_structure_shape_checked(tmp_path: Path) -> None:
     with pytest.raises(DatabaseError, match="structure must be float16"):
         PartData(part.name, part.source, part.descriptors, part.geotags, part.names,
                  np.zeros((5, 10, 2), np.float16))
+
+
+def test_search_refuses_descriptors_that_are_not_unit_vectors(tmp_path: Path) -> None:
+    """A scaled (x100) or overflowing (all 3e38) descriptor made inner products > 1, hence
+    distance 0.0 to arbitrary entries: a 'perfect' match through any gate. Refused now."""
+    from lc2_core.database import DescriptorError
+
+    part = _part("day2", 50, 0)
+    db = create_database(tmp_path / "db", part, ENC, ORIGIN)
+    true = part.descriptors[7]
+    for bad in (true * 100, np.full(64, 3e38, np.float32), np.zeros(64, np.float32),
+                true * 0.9, np.stack([true, true * 100])):
+        with pytest.raises(DescriptorError, match="not a unit vector") as info:
+            search(db, bad, 5)
+        assert info.value.reason == "descriptor_not_unit"
+        with pytest.raises(DescriptorError):
+            search(db, bad, 5, prior_xy=np.array([14.0, 1.0]), radius_m=10.0)
+    with pytest.raises(DescriptorError, match="NaN or inf") as info:
+        search(db, np.full(64, np.inf, np.float32), 5)
+    assert info.value.reason == "bad_descriptor"
+    # within the database's own unit tolerance (1e-3) a query is taken as it is
+    res = search(db, true * np.float32(1.0005), 3)
+    assert res.indices[0, 0] == 7 and res.distances[0, 0] < 1e-3
+    assert (res.distances[0, 1:] > 0.5).all()
