@@ -269,17 +269,19 @@ def flush_chunk(writer: Any, *, fsync: bool = True) -> bool:
     """Write a ``rosbags`` mcap Writer's open chunk to the file now and flush it to disk.
 
     ``rosbags`` (0.11.9) buffers messages in ``writer.storage.chunk`` until it holds 1 MiB;
-    ``close_chunk`` writes it with its message index, exactly as the size trigger would.
+    ``close_chunk`` writes it with its message index, exactly as the size trigger would. A
+    chunk without messages (only a new topic's schema and channel) is left open: written
+    alone it would carry an empty time range, and nothing of it is needed before a message.
 
     Args:
         writer: an open ``rosbags.rosbag2.Writer`` with mcap storage.
         fsync: also ``fsync`` the file, so a power cut (not only a killed process) keeps it.
 
     Returns:
-        Whether a chunk was written (False when nothing was pending).
+        Whether a chunk was written (False when no message was pending).
     """
     storage = writer.storage
-    if storage is None or not storage.chunk.bio.tell():
+    if storage is None or not storage.chunk.msgs:
         return False
     storage.close_chunk()
     storage.bio.flush()

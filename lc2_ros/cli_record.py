@@ -12,7 +12,10 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
     """Register ``lc2 record``."""
     p = sub.add_parser(name, help="record ROS topics into a rosbag2 (mcap)",
                        description="Record until Ctrl-C or SIGTERM; the bag is then closed "
-                                   "cleanly with everything received.")
+                                   "cleanly with everything received. What arrives is "
+                                   "flushed to disk every bags.record_flush_s (1 s), so a "
+                                   "recorder killed outright loses at most about that much: "
+                                   "lc2 reads such a bag as it is, lc2 bag recover repairs it.")
     p.add_argument("--topics", nargs="+", required=True, metavar="TOPIC",
                    help="topics to record (subscribed as soon as they appear)")
     p.add_argument("--out", type=Path, required=True, help="bag directory to create")

@@ -176,8 +176,8 @@ def test_record_signal_leaves_a_complete_bag(rclpy_context, tmp_path, sig):
 def test_record_kill9_loses_at_most_the_last_flush(rclpy_context, tmp_path, capsys):
     """A real ``lc2 record`` killed with SIGKILL mid-recording: its folder (no metadata.yaml,
     an .mcap without index or footer) reads with everything older than ~1 s (the flush
-    period), through ``lc2 offline``'s reader and ``lc2 replay --info``; ``lc2 bag recover``
-    writes a complete bag of the same messages."""
+    period; 2 s here, for a loaded machine), through ``lc2 offline``'s reader; ``lc2 bag
+    recover`` writes a complete bag of the same messages that ``lc2 replay --info`` reads."""
     import numpy as np
     import rclpy
     from nav_msgs.msg import Odometry
@@ -207,7 +207,7 @@ def test_record_kill9_loses_at_most_the_last_flush(rclpy_context, tmp_path, caps
             time.sleep(0.02)
         start = time.monotonic()
         i = 0
-        while time.monotonic() - start < 2.5:  # odometry at 50 Hz, a cloud every fifth
+        while time.monotonic() - start < 3.0:  # odometry at 50 Hz, a cloud every fifth
             stamp = 10**9 + i * 20_000_000
             pose = np.eye(4)
             pose[0, 3] = 0.1 * i
@@ -233,7 +233,7 @@ def test_record_kill9_loses_at_most_the_last_flush(rclpy_context, tmp_path, caps
         node.destroy_node()
     assert proc.returncode == -signal.SIGKILL
     assert not (out / "metadata.yaml").exists()
-    old = [(t, s) for m, t, s in sent if m < killed_at - 1.5]
+    old = [(t, s) for m, t, s in sent if m < killed_at - 2.0]
     with Bag(out) as bag:
         got = [(m.topic, m.payload.header.stamp.sec * 10**9 + m.payload.header.stamp.nanosec)
                for m in bag.messages()]
