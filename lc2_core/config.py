@@ -181,6 +181,12 @@ class RetrievalConfig:
                                  "+0.015 / +0.019 top-1 on the benchmark, +0 / +0.005 on the "
                                  "validation town, nothing online (README). 0 = no extra crops.",
                                  ge=0.0, le=45.0)
+    min_valid_fraction: float = _p(0.05, "A LiDAR query's range image with fewer valid "
+                                   "pixels (finite, range > 0) than this fraction is not "
+                                   "encoded and sends no query (dropped as "
+                                   "sparse_range_image); simulated scans of every sensor "
+                                   "preset hold 0.50-0.97, a real OS1-128 scan 0.78. "
+                                   "0 = no check.", ge=0.0, le=1.0)
 
 
 @dataclass(frozen=True)
@@ -394,6 +400,9 @@ class BagsConfig:
     record_qos_depth: int = _p(0, "History depth of record subscriptions; 0 = keep all, so a "
                                "burst is never overwritten before it is written.",
                                ge=0, le=1000000)
+    record_flush_s: float = _p(1.0, "Record: the open MCAP chunk is written and flushed to "
+                               "disk at least this often, so a crashed recorder loses at "
+                               "most about this much.", gt=0.0, le=60.0)
 
 
 @dataclass(frozen=True)
