@@ -70,11 +70,15 @@ def cloud_to_array(msg: Any) -> np.ndarray:
         Shape ``(height, width)`` for an organised cloud (height > 1), else ``(width,)``.
 
     Raises:
-        MessageError: a field that overruns ``point_step``, an unknown datatype, duplicate
+        MessageError: a field that overruns ``point_step`` (also by a huge ``count``), a
+            ``point_step`` of 0 for a non-empty cloud, an unknown datatype, duplicate
             names, ``row_step < width * point_step``, or data whose length is not
             ``height * row_step``.
     """
     h, w, step, row = int(msg.height), int(msg.width), int(msg.point_step), int(msg.row_step)
+    if h * w > 0 and step <= 0:
+        raise MessageError(f"PointCloud2 point_step {step} with {h * w} points (each point "
+                           f"needs at least one byte)")
     order = ">" if msg.is_bigendian else "<"
     names, formats, offsets = [], [], []
     for f in msg.fields:
@@ -84,10 +88,12 @@ def cloud_to_array(msg: Any) -> np.ndarray:
             raise MessageError(f"PointCloud2 has duplicate field {f.name!r}")
         count = max(int(f.count), 1)
         base = np.dtype(order + POINTFIELD_DTYPES[f.datatype])
-        fmt = base if count == 1 else np.dtype((base, (count,)))
-        if f.offset + fmt.itemsize > step:
+        size = count * base.itemsize  # in Python ints: a huge count must not reach numpy
+        if int(f.offset) + size > step:
             raise MessageError(f"PointCloud2 point_step {step} is smaller than field "
-                               f"{f.name!r} (offset {f.offset} + {fmt.itemsize} bytes)")
+                               f"{f.name!r} (offset {f.offset} + {count} x {base.itemsize} "
+                               f"bytes)")
+        fmt = base if count == 1 else np.dtype((base, (count,)))
         names.append(f.name)
         formats.append(fmt)
         offsets.append(int(f.offset))

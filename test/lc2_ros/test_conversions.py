@@ -115,6 +115,11 @@ def test_empty_cloud() -> None:
     (lambda m: setattr(m, "row_step", 10), r"row_step 10 < width 3 x point_step 32"),
     (lambda m: m.fields.append(PointField(name="q", offset=0, datatype=42, count=1)),
      r"unknown datatype 42"),
+    (lambda m: setattr(m.fields[0], "count", 2**31),
+     r"point_step 32 is smaller than field 'x' \(offset 0 \+ 2147483648 x 4 bytes\)"),
+    (lambda m: (setattr(m, "fields", []), setattr(m, "point_step", 0),
+                setattr(m, "row_step", 0), setattr(m, "data", b"")),
+     r"point_step 0 with 3 points"),
 ])
 def test_malformed_clouds_raise_message_error(mutate, pattern: str) -> None:
     msg = _cloud(np.array(PTS, dtype=object), XYZIR, 32)
