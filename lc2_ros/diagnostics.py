@@ -18,17 +18,18 @@ does not publish: it logs one fatal line and exits.)
 
 Problems are logged through :class:`Throttle`: the first of each *kind* at once, then at
 most once per ``nodes.log_throttle_s`` with the number suppressed meanwhile, so a stream of
-bad clouds gives one line, not one per message. The kind is the reason plus the problem text
-with its numbers blanked, so "point_step too small" and "data length mismatch" are told
-apart while 10 000 equal errors are not.
+bad clouds gives one line, not one per message. The kind is the drop reason
+(``malformed_cloud``, ``stamp_backwards`` ...), never the problem text: clouds that differ
+only in their field names, or any other text a sender controls, cannot open new kinds.
+The throttle's table is bounded anyway (:data:`Throttle.MAX_KINDS`, least recently logged
+kind evicted first), so its memory stays bounded whatever calls it.
 """
 
 from __future__ import annotations
 
-import re
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter, OrderedDict, deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -40,22 +41,29 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 __all__ = ["NodeDiagnostics", "Throttle"]
 
-_DIGITS = re.compile(r"[-+]?\d[\d.e+-]*")
-
-
 class Throttle:
-    """At most one log line per kind per period.
+    """At most one log line per kind per period, over a bounded table of kinds.
 
     Args:
         period_s: minimum time between two lines of the same kind.
         clock: monotonic seconds (injectable for tests).
+        max_kinds: most kinds remembered; a new kind beyond it evicts the least recently
+            logged one (which then logs again at once when it recurs).
     """
 
-    def __init__(self, period_s: float, clock: Any = time.monotonic) -> None:
+    #: default bound of the kind table (lc2's nodes have a few dozen drop reasons).
+    MAX_KINDS = 128
+
+    def __init__(self, period_s: float, clock: Any = time.monotonic,
+                 max_kinds: int = MAX_KINDS) -> None:
         self._period = float(period_s)
         self._clock = clock
-        self._last: dict[str, float] = {}
+        self._max = int(max_kinds)
+        self._last: OrderedDict[str, float] = OrderedDict()
         self._suppressed: Counter[str] = Counter()
+
+    def __len__(self) -> int:
+        return len(self._last)
 
     def check(self, kind: str) -> int | None:
         """``None`` to stay quiet, else the number of lines suppressed since the last one."""
@@ -65,6 +73,10 @@ class Throttle:
             self._suppressed[kind] += 1
             return None
         self._last[kind] = now
+        self._last.move_to_end(kind)
+        while len(self._last) > self._max:
+            old, _ = self._last.popitem(last=False)
+            self._suppressed.pop(old, None)
         return self._suppressed.pop(kind, 0)
 
 
@@ -124,8 +136,8 @@ class NodeDiagnostics:
         self.warn(reason, f"dropped ({reason}): {detail}")
 
     def warn(self, reason: str, text: str) -> None:
-        """Log a warning, at most once per period for each kind of ``reason`` + ``text``."""
-        suppressed = self._throttle.check(f"{reason}|{_DIGITS.sub('#', text)}")
+        """Log a warning, at most once per period for each ``reason`` (whatever ``text``)."""
+        suppressed = self._throttle.check(reason)
         if suppressed is None:
             return
         more = f" ({suppressed} more like this since the last report)" if suppressed else ""

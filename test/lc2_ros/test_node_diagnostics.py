@@ -24,6 +24,39 @@ def test_throttle_once_per_kind_per_period() -> None:
     assert th.check("a") is None
 
 
+def test_throttle_table_is_bounded() -> None:
+    now = [0.0]
+    th = Throttle(10.0, clock=lambda: now[0], max_kinds=16)
+    for i in range(1000):
+        assert th.check(f"kind{i}") == 0
+    assert len(th) == 16
+    assert th.check("kind999") is None  # the recent kinds are still held back
+    assert th.check("kind0") == 0  # an evicted one logs again at once
+
+
+def test_drops_of_one_reason_log_once_whatever_their_text(ros: Any, capfd: Any) -> None:
+    """200 clouds without x/y/z whose field names all differ: one WARN line, not 200."""
+    import itertools
+    import string
+
+    from sensor_msgs.msg import PointField
+
+    node = ros.add(RangeImageNode(context=ros.context, namespace=ros.ns,
+        parameter_overrides=[Parameter("nodes.points_sensor_qos", value=False),
+                             Parameter("nodes.log_throttle_s", value=60.0)]))
+    pc = ros.publisher(PointCloud2, "points")
+    names = ["".join(t) for t in itertools.product(string.ascii_lowercase, repeat=2)][:200]
+    for k, name in enumerate(names, 1):  # one at a time: the node's queue is short
+        pc.publish(PointCloud2(header=make_header(0, "l"), height=1, width=1, point_step=4,
+                               row_step=4, data=bytes(4), fields=[PointField(
+                                   name=name, offset=0, datatype=PointField.FLOAT32,
+                                   count=1)]))
+        assert ros.spin_until(
+            lambda k=k: node.diag.snapshot()["drops"].get("malformed_cloud") == k)
+    lines = [ln for ln in capfd.readouterr().err.splitlines() if "malformed_cloud" in ln]
+    assert len(lines) == 1 and "no x/y/z field(s)" in lines[0]
+
+
 def test_status_carries_rates_drops_latency_and_level(ros: Any) -> None:
     node = ros.add(RangeImageNode(context=ros.context, namespace=ros.ns,
         parameter_overrides=[
