@@ -34,6 +34,7 @@ import fcntl
 import hashlib
 import io
 import json
+import math
 import os
 import re
 import secrets
@@ -325,12 +326,77 @@ def read_manifest(path: str | Path) -> dict[str, Any]:
     if man["geotag_columns"] != list(GEOTAG_COLUMNS):
         raise DatabaseError(f"{mpath}: geotag columns {man['geotag_columns']} are not "
                             f"{list(GEOTAG_COLUMNS)}")
-    for part in man["parts"]:
-        if not (isinstance(part, dict) and isinstance(part.get("count"), int)
-                and isinstance(part.get("files"), dict)
-                and all(f in man["files"] for f in part["files"].values())):
-            raise DatabaseError(f"{mpath}: malformed part entry {part!r}")
+    _check_nested(man, mpath)
     return man
+
+
+_NUMBER = (int, float)
+_ENCODER_KEYS = {"name": str, "weights_sha256": str, "dim": int, "modality": str}
+_FILE_KEYS = {"sha256": str, "bytes": int}
+_NPY_KEYS = {**_FILE_KEYS, "dtype": str, "shape": list}
+_PART_KEYS = {"name": str, "source": str, "count": int, "files": dict}
+_INDEX_KEYS = {"kind": str, "file": str, "params": dict}
+#: index kind -> the search parameter :func:`~lc2_core.database.search.read_index_file` sets.
+_INDEX_PARAM = {"ivf": "nprobe", "hnsw": "ef_search"}
+
+
+def _fields(mpath: Path, where: str, obj: Any, keys: Mapping[str, type | tuple[type, ...]]
+            ) -> None:
+    """``obj`` must be a mapping holding every key of ``keys`` with a value of its type
+    (``bool`` is not a number here, and numbers must be finite and counts >= 0)."""
+    if not isinstance(obj, dict):
+        raise DatabaseError(f"{mpath}: {where} must be a mapping, got {obj!r}")
+    for key, typ in keys.items():
+        value = obj.get(key)
+        names = typ.__name__ if isinstance(typ, type) else "number"
+        if not isinstance(value, typ) or isinstance(value, bool):
+            raise DatabaseError(f"{mpath}: {where}: key {key!r} missing or not a {names} "
+                                f"(got {value!r})")
+        if isinstance(value, int | float) and not (math.isfinite(value) and
+                                                   (typ is not int or value >= 0)):
+            raise DatabaseError(f"{mpath}: {where}: key {key!r} = {value!r} is out of range")
+
+
+def _check_nested(man: Mapping[str, Any], mpath: Path) -> None:
+    """Validate the manifest below the top level: encoder, files, parts, index, origin.
+
+    Every key a reader looks up is checked here, so a hand-edited or truncated manifest is
+    one :class:`DatabaseError` naming the key, never a ``KeyError`` later; file names must
+    be lc2's own (no path can point outside the database directory).
+    """
+    _fields(mpath, "encoder", man["encoder"], _ENCODER_KEYS)
+    for key in ("dim", "modality"):
+        if man["encoder"][key] != man[key]:
+            raise DatabaseError(f"{mpath}: encoder {key} {man['encoder'][key]!r} is not the "
+                                f"database's {key} {man[key]!r}")
+    for fname, entry in man["files"].items():
+        if not _OWNED.match(fname):
+            raise DatabaseError(f"{mpath}: files: {fname!r} is not an lc2 database file name")
+        npy = fname.endswith(".npy")
+        _fields(mpath, f"files[{fname!r}]", entry, _NPY_KEYS if npy else _FILE_KEYS)
+        if npy and not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0
+                           for v in entry["shape"]):
+            raise DatabaseError(f"{mpath}: files[{fname!r}]: shape {entry['shape']!r} is not "
+                                f"a list of sizes")
+    for k, part in enumerate(man["parts"]):
+        _fields(mpath, f"parts[{k}]", part, _PART_KEYS)
+        for kind, fname in part["files"].items():
+            if fname not in man["files"]:
+                raise DatabaseError(f"{mpath}: parts[{k}] ({part['name']!r}): {kind} file "
+                                    f"{fname!r} has no entry in files")
+    index = man.get("index")
+    if index is not None:
+        _fields(mpath, "index", index, _INDEX_KEYS)
+        param = _INDEX_PARAM.get(index["kind"])
+        if param is None:
+            raise DatabaseError(f"{mpath}: index: kind {index['kind']!r} is not one of "
+                                f"{', '.join(_INDEX_PARAM)}")
+        if index["file"] not in man["files"]:
+            raise DatabaseError(f"{mpath}: index: file {index['file']!r} has no entry in files")
+        _fields(mpath, "index.params", index["params"], {param: int})
+    origin = man.get("geodetic_origin")
+    if origin is not None:
+        _fields(mpath, "geodetic_origin", origin, dict.fromkeys(("lat", "lon", "alt"), _NUMBER))
 
 
 def _check_encoder(man: Mapping[str, Any], path: Path, expected: EncoderInfo) -> None:
@@ -542,8 +608,6 @@ def load_database(path: str | Path, *, encoder: Any | None = None,
         from lc2_core.database.search import read_index_file
 
         fname = man["index"]["file"]
-        if fname not in man["files"]:
-            raise IntegrityError(f"{path}: index file {fname} has no checksum entry")
         _check_file(path / fname, man["files"][fname], verify)
         ann = read_index_file(path / fname, man["index"]["params"])
         if ann.ntotal != man["count"] or ann.d != man["dim"]:
@@ -796,8 +860,6 @@ def verify_database(path: str | Path) -> VerifyReport:
     names = [p["name"] for p in man["parts"]]
     if len(set(names)) != len(names):
         problems.append(f"duplicate part names: {names}")
-    if man["encoder"].get("dim") != man["dim"]:
-        problems.append(f"encoder dimension {man['encoder'].get('dim')} != dim {man['dim']}")
     referenced = set(man["files"]) | {"manifest.json", _LOCK}
     for f in sorted(path.iterdir()):
         if f.name not in referenced:

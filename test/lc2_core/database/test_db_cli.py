@@ -87,3 +87,28 @@ def test_db_cli_refuses_other_model_and_bad_source(tmp_path: Path, setup, capsys
     assert main(["db", "build", "--out", str(tmp_path / "x"), *margs]) == 2
     assert "exactly one source" in capsys.readouterr().err
     assert main(["db", "verify", str(tmp_path / "nothing")]) == 1
+
+
+def test_db_cli_mangled_manifest_is_one_line(tmp_path: Path, setup, capsys) -> None:
+    """``db info`` / ``verify`` / ``query`` on a hand-edited manifest: a one-line error
+    naming the file and key (they raised KeyError 'name' / 'sha256')."""
+    ds, margs, disp = setup
+    db = tmp_path / "db"
+    assert main(["db", "build", "--data", str(ds), "--session", "day3", "--out", str(db),
+                 *margs, "--no-progress"]) == 0
+    np.save(tmp_path / "q.npy", disp["day3"][0])
+    mpath = db / "manifest.json"
+    good = json.loads(mpath.read_text())
+    no_name = json.loads(json.dumps(good))
+    del no_name["encoder"]["name"]
+    no_sha = json.loads(json.dumps(good))
+    del no_sha["files"][next(iter(no_sha["files"]))]["sha256"]
+    capsys.readouterr()
+    for man, key in ((no_name, "'name'"), (no_sha, "'sha256'")):
+        mpath.write_text(json.dumps(man))
+        for argv, code in ((["db", "info", str(db)], 2), (["db", "verify", str(db)], 1),
+                           (["db", "query", str(db), str(tmp_path / "q.npy"), *margs], 2)):
+            assert main(argv) == code
+            out = capsys.readouterr()
+            text = (out.err if code == 2 else out.out).strip().splitlines()
+            assert f"key {key} missing" in text[0] and str(mpath) in text[0]

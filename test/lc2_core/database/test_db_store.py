@@ -306,3 +306,75 @@ def test_db_structure_shape_checked(tmp_path: Path) -> None:
     with pytest.raises(DatabaseError, match="structure must be float16"):
         PartData(part.name, part.source, part.descriptors, part.geotags, part.names,
                  np.zeros((5, 10, 2), np.float16))
+
+
+def _mutations(man: dict, path: tuple = ()) -> list[tuple[tuple, str]]:
+    """Every (key path, how) that deletes a nested key or replaces it by a string / None."""
+    out = []
+    items = man.items() if isinstance(man, dict) else enumerate(man)
+    for key, value in items:
+        here = (*path, key)
+        if path:  # the top-level keys are checked by test_db_refuses_non_database_...
+            out += [(here, how) for how in ("delete", "string", "null")]
+        if isinstance(value, dict | list) and not (path and path[-1] == "shape"):
+            out += _mutations(value, here)
+    return out
+
+
+def _apply(man: dict, where: tuple, how: str) -> dict:
+    man = json.loads(json.dumps(man))
+    obj = man
+    for key in where[:-1]:
+        obj = obj[key]
+    if how == "delete":
+        del obj[where[-1]]
+    else:
+        obj[where[-1]] = "north" if how == "string" else None
+    return man
+
+
+def test_db_every_mangled_manifest_key_is_a_database_error(tmp_path: Path) -> None:
+    """Each nested manifest key deleted, or made a string or null (``db info`` met
+    ``KeyError: 'name'``, ``db verify`` ``KeyError: 'sha256'``): loading either works or
+    raises DatabaseError naming the key, and verify reports it without raising."""
+    db = create_database(tmp_path / "db", _part("a", 60, 0), ENC, ORIGIN,
+                         index={"kind": "hnsw", "hnsw_m": 8})
+    mpath = db.path / "manifest.json"
+    good = json.loads(mpath.read_text())
+    cases = _mutations(good)
+    assert len(cases) > 60
+    refused = 0
+    for where, how in cases:
+        mpath.write_text(json.dumps(_apply(good, where, how)))
+        report = verify_database(db.path)
+        try:
+            got = load_database(db.path, encoder=ENC)
+        except DatabaseError as exc:
+            refused += 1
+            if isinstance(exc, EncoderMismatchError):  # verify has no encoder to compare
+                continue
+            assert not report.ok and str(exc) in report.problems[0]
+            continue
+        assert report.ok, (where, how, report.problems)
+        assert len(got) == 60 and got.encoder.weights_sha256 == ENC.weights_sha256
+        assert got.origin in (ORIGIN, None) and got.index_kind in ("hnsw", "flat")
+        assert search(got, got.descriptors[:2], 1).indices[:, 0].tolist() == [0, 1]
+    assert refused > 50
+    for where, how, message in [
+        (("encoder", "name"), "delete", r"encoder: key 'name' missing"),
+        (("index", "file"), "delete", r"index: key 'file' missing"),
+        (("geodetic_origin", "lat"), "string", r"geodetic_origin: key 'lat' missing or not "
+                                               r"a number \(got 'north'\)"),
+    ]:
+        mpath.write_text(json.dumps(_apply(good, where, how)))
+        with pytest.raises(DatabaseError, match=message):
+            load_database(db.path)
+    fname = next(iter(good["files"]))
+    mpath.write_text(json.dumps(_apply(good, ("files", fname, "sha256"), "delete")))
+    with pytest.raises(DatabaseError, match=rf"files\['{fname}'\]: key 'sha256' missing"):
+        load_database(db.path)
+    escape = json.loads(json.dumps(good))
+    escape["files"]["../../etc/passwd"] = escape["files"].pop(fname)
+    mpath.write_text(json.dumps(escape))
+    with pytest.raises(DatabaseError, match="not an lc2 database file name"):
+        load_database(db.path)
