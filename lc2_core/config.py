@@ -44,6 +44,7 @@ __all__ = [
     "SimConfig",
     "SimMonoConfig",
     "TrainConfig",
+    "check_key",
     "config_from_dict",
     "config_to_dict",
     "default_config_path",
@@ -618,6 +619,24 @@ def _build_section(name: str, cls: type, values: Mapping[str, Any]) -> Any:
     kwargs = {k: _check_value(f"{name}.{k}", v, hints[k], fields[k].metadata)
               for k, v in values.items()}
     return cls(**kwargs)
+
+
+def check_key(key: str, value: Any) -> Any:
+    """Validate one value for the dotted ``key`` (``section.field``) as a config file's would
+    be: its type, bounds and choices; returns it coerced (an int for a float key -> float).
+
+    Raises:
+        ConfigError: an unknown key, or a value the key does not accept (names the key).
+    """
+    section, _, name = key.partition(".")
+    sections = {f.name: f for f in dataclasses.fields(Config)}
+    if section not in sections:
+        raise ConfigError(f"{key}: unknown section {section!r}")
+    cls = typing.get_type_hints(Config)[section]
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    if name not in fields:
+        raise ConfigError(f"{key}: unknown key")
+    return _check_value(key, value, typing.get_type_hints(cls)[name], fields[name].metadata)
 
 
 def config_from_dict(data: Mapping[str, Any] | None) -> Config:

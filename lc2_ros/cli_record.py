@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lc2_core.cli.argtypes import config_value, positive_seconds
+
 __all__ = ["add_parser", "run"]
 
 
@@ -16,8 +18,9 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
     p.add_argument("--topics", nargs="+", required=True, metavar="TOPIC",
                    help="topics to record (subscribed as soon as they appear)")
     p.add_argument("--out", type=Path, required=True, help="bag directory to create")
-    p.add_argument("--qos-depth", type=int, help="subscription history depth; 0 = keep all")
-    p.add_argument("--duration", type=float, metavar="S",
+    p.add_argument("--qos-depth", type=config_value("bags.record_qos_depth"),
+                   help="subscription history depth; 0 = keep all")
+    p.add_argument("--duration", type=positive_seconds, metavar="S",
                    help="stop after S seconds (default: until Ctrl-C / SIGTERM)")
     p.add_argument("--use-sim-time", action="store_true",
                    help="log times from /clock instead of the system clock")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lc2_core.cli.argtypes import config_value, non_negative_seconds, positive_seconds
+
 __all__ = ["add_parser", "run"]
 
 
@@ -14,20 +16,23 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
                        description="Publish a bag's messages in log-time order with their "
                                    "original bytes and header stamps.")
     p.add_argument("bag", type=Path, help="bag directory, or a bare .mcap / .db3 file")
-    p.add_argument("--rate", type=float, help="speed factor; 0 = as fast as possible "
+    p.add_argument("--rate", type=config_value("bags.replay_rate"),
+                   help="speed factor; 0 = as fast as possible "
                    "(default bags.replay_rate)")
     p.add_argument("--topics", nargs="+", default=[], metavar="TOPIC",
                    help="replay only these topics")
     p.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO",
                    help="publish bag topic FROM on TO")
-    p.add_argument("--start-offset", type=float, default=0.0, metavar="S",
+    p.add_argument("--start-offset", type=non_negative_seconds, default=0.0, metavar="S",
                    help="skip the first S seconds of bag time")
-    p.add_argument("--duration", type=float, metavar="D", help="replay D seconds of bag time")
+    p.add_argument("--duration", type=positive_seconds, metavar="D",
+                   help="replay D seconds of bag time")
     p.add_argument("--clock", nargs="?", type=float, const=0.0, metavar="HZ",
                    help="publish /clock from the bag time (at HZ, default bags.clock_hz)")
-    p.add_argument("--qos-depth", type=int, help="publisher history depth; 0 = keep all")
+    p.add_argument("--qos-depth", type=config_value("bags.qos_depth"),
+                   help="publisher history depth; 0 = keep all")
     p.add_argument("--best-effort", action="store_true", help="best-effort publishers")
-    p.add_argument("--wait-subscribers", type=float, metavar="S",
+    p.add_argument("--wait-subscribers", type=config_value("bags.wait_subscribers_s"), metavar="S",
                    help="wait up to S seconds for a subscriber on every topic")
     p.add_argument("--min-subscribers", nargs="*", default=[], metavar="TOPIC=N",
                    help="with --wait-subscribers: wait for N subscribers on TOPIC")

@@ -19,6 +19,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from lc2_core.cli.argtypes import config_value
+
 __all__ = ["add_parser", "run"]
 
 
@@ -103,9 +105,11 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
                    choices=("auto", "disparity", "depth", "rgb", "range"),
                    help="range = LiDAR range panoramas (.npy, metres) via the range encoder")
     q.add_argument("--depth-model", type=Path, help="depth model for RGB query images")
-    q.add_argument("--top-k", type=int, help="candidates (default retrieval.top_k)")
+    q.add_argument("--top-k", type=config_value("retrieval.top_k"),
+                   help="candidates (default retrieval.top_k)")
     q.add_argument("--prior", type=_pair, help="position guess X,Y in the map frame")
-    q.add_argument("--radius", type=float, help="radius around --prior, metres "
+    q.add_argument("--radius", type=config_value("retrieval.radius_m"),
+                   help="radius around --prior, metres "
                    "(default retrieval.radius_m)")
     q.add_argument("--exact", action="store_true", help="exact search even with an index")
     q.add_argument("--json", action="store_true", help="print JSON")
@@ -212,7 +216,7 @@ def _query(args: argparse.Namespace, cfg: Any) -> int:
     if kind == "auto":
         kind = "rgb" if read_image(files[0]).ndim == 3 else "disparity"
     desc = describe_files(model, files, cfg, kind=kind, plugin=_plugin(args, cfg))
-    k = args.top_k or cfg.retrieval.top_k
+    k = cfg.retrieval.top_k if args.top_k is None else args.top_k
     radius = cfg.retrieval.radius_m if args.radius is None else args.radius
     prior = None if args.prior is None else np.asarray(args.prior)
     res = search(db, desc, k, prior_xy=prior, radius_m=radius if prior is not None else 0.0,

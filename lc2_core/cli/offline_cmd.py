@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lc2_core.cli.argtypes import non_negative_seconds, positive_seconds
+
 __all__ = ["add_parser", "run"]
 
 
@@ -36,9 +38,9 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
                    help="ground-truth Odometry for the evaluation, used when present (/odom_gt)")
     p.add_argument("--disparity-topic", default="/camera/disparity",
                    help="camera disparity Image (read with nodes.camera_queries)")
-    p.add_argument("--start-offset", type=float, default=0.0, metavar="S",
+    p.add_argument("--start-offset", type=non_negative_seconds, default=0.0, metavar="S",
                    help="skip the first S seconds of the bag")
-    p.add_argument("--duration", type=float, default=None, metavar="D",
+    p.add_argument("--duration", type=positive_seconds, default=None, metavar="D",
                    help="run on D seconds of the bag")
     p.add_argument("--no-plots", action="store_true", help="no PNG plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

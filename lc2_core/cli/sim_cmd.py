@@ -6,6 +6,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from lc2_core.cli.argtypes import config_value
+
 __all__ = ["add_parser", "overrides", "run"]
 
 #: option dest -> config key it overrides.
@@ -26,22 +28,27 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
                        "config's sim / sensor sections.")
     p.add_argument("--out", type=Path, required=True, help="dataset folder to create")
     p.add_argument("--config", help="YAML config (default: the shipped config/lc2.yaml)")
-    p.add_argument("--seed", type=int, help="town and session seed")
+    p.add_argument("--seed", type=config_value("sim.seed"), help="town and session seed")
     p.add_argument("--sessions", help="comma-separated session names, e.g. day1,day2,night "
                    "('night' in a name makes it a night session)")
     p.add_argument("--database", help="the database session (default day2)")
     p.add_argument("--lidar", help="sensor preset: os1-64, os1-128, hdl-64e, vlp-16")
-    p.add_argument("--blocks", help="town size in blocks, N or NXxNY (e.g. 5 or 6x4)")
-    p.add_argument("--length", type=float, help="metres driven per session")
-    p.add_argument("--scan-spacing", type=float, help="metres of travel between scans")
-    p.add_argument("--rate", type=float, help="fixed scan rate in Hz (10 = a real sensor); "
+    p.add_argument("--blocks", type=_blocks, help="town size in blocks, N or NXxNY (e.g. 5 or 6x4)")
+    p.add_argument("--length", type=config_value("sim.route_length_m"),
+                   help="metres driven per session")
+    p.add_argument("--scan-spacing", type=config_value("sim.scan_spacing_m"),
+                   help="metres of travel between scans")
+    p.add_argument("--rate", type=config_value("sim.scan_rate_hz"),
+                   help="fixed scan rate in Hz (10 = a real sensor); "
                    "overrides --scan-spacing")
-    p.add_argument("--image-spacing", type=float, help="metres of travel between images")
+    p.add_argument("--image-spacing", type=config_value("sim.image_spacing_m"),
+                   help="metres of travel between images")
     p.add_argument("--trajectory", help="drive this TUM / KITTI trajectory's shape")
-    p.add_argument("--heading-error", type=float,
+    p.add_argument("--heading-error", type=config_value("sim.odom_heading_error_deg"),
                    help="initial odometry heading error, degrees (the paper: 30)")
-    p.add_argument("--gnss-sigma", type=float, help="GNSS noise sigma, metres")
-    p.add_argument("--camera-scale", type=float,
+    p.add_argument("--gnss-sigma", type=config_value("sim.gnss_sigma_m"),
+                   help="GNSS noise sigma, metres")
+    p.add_argument("--camera-scale", type=config_value("sim.camera_scale"),
                    help="rendered image size as a fraction of camera.width x height")
     p.add_argument("--no-bags", action="store_true", help="skip the rosbag2 files")
     p.add_argument("--no-png", action="store_true", help="skip the PNGs")
@@ -50,14 +57,19 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
     p.set_defaults(func=run)
 
 
+def _blocks(text: str) -> tuple[int, int]:
+    """``--blocks N`` or ``NXxNY`` -> (blocks_x, blocks_y), each within sim.blocks_x's bounds
+    (so ``--blocks 0`` blames the flag, not the config file)."""
+    check_x, check_y = config_value("sim.blocks_x"), config_value("sim.blocks_y")
+    parts = text.lower().split("x")
+    if len(parts) not in (1, 2):
+        raise argparse.ArgumentTypeError(f"expected N or NXxNY, got {text!r}")
+    return check_x(parts[0]), check_y(parts[-1])
+
+
 def overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """The dotted config overrides the options ask for.
-
-    Raises:
-        ConfigError: a malformed ``--blocks``.
-    """
-    from lc2_core.errors import ConfigError
-
+    """The dotted config overrides the options ask for (their values are already checked
+    against the keys' bounds by the parser)."""
     out: dict[str, Any] = {}
     for dest, key in _KEYS.items():
         value = getattr(args, dest, None)
@@ -65,13 +77,7 @@ def overrides(args: argparse.Namespace) -> dict[str, Any]:
             continue
         out[key] = value
     if args.blocks:
-        try:
-            parts = [int(v) for v in args.blocks.lower().split("x")]
-        except ValueError:
-            raise ConfigError(f"--blocks: expected N or NXxNY, got {args.blocks!r}") from None
-        if len(parts) not in (1, 2):
-            raise ConfigError(f"--blocks: expected N or NXxNY, got {args.blocks!r}")
-        out["sim.blocks_x"], out["sim.blocks_y"] = parts[0], parts[-1]
+        out["sim.blocks_x"], out["sim.blocks_y"] = args.blocks
     if args.sessions:
         out["sim.sessions"] = [s.strip() for s in args.sessions.split(",") if s.strip()]
     if args.no_bags:

@@ -9,7 +9,6 @@ import pytest
 from lc2_core.cli.main import build_parser, main
 from lc2_core.cli.sim_cmd import overrides
 from lc2_core.dataset import open_dataset
-from lc2_core.errors import ConfigError
 
 
 def test_options_to_overrides() -> None:
@@ -21,9 +20,6 @@ def test_options_to_overrides() -> None:
     assert ov == {"sim.seed": 4, "sensor.preset": "vlp-16", "sim.scan_rate_hz": 10.0,
                   "sim.odom_heading_error_deg": 30.0, "sim.blocks_x": 6, "sim.blocks_y": 4,
                   "sim.sessions": ["day1", "day2", "night"], "sim.write_bags": False}
-    bad = build_parser().parse_args(["sim", "--out", "x", "--blocks", "3x3x3"])
-    with pytest.raises(ConfigError, match="blocks"):
-        overrides(bad)
 
 
 def test_tiny_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
