@@ -675,6 +675,9 @@ def load_config(path: str | Path | None = None,
         raw = yaml.safe_load(path.read_text()) or {}
     except OSError as exc:
         raise ConfigError(f"cannot read config {path}: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config {path} is not a text (UTF-8) file: {exc.reason} at byte "
+                          f"{exc.start}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"config {path} is not valid YAML: {exc}") from exc
     if isinstance(raw, Mapping) and raw and all(

@@ -19,12 +19,24 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Print or validate; a bad file raises ConfigError (exit 2 with the key named)."""
+    """Print or validate; a bad file raises ConfigError (exit 2 with the key named).
+
+    ``check`` also resolves what the nodes resolve at start from the values alone (the
+    sensor preset or custom beam table), so a file it passes does not fail ``lc2 launch``
+    on those.
+    """
     from lc2_core.config import load_config, render_yaml
+    from lc2_core.errors import ConfigError
+    from lc2_core.sensors import lidar_from_config
 
     cfg = load_config(args.config)
     if args.action == "show":
         print(render_yaml(cfg, ros=not args.plain), end="")
-    else:
-        print(f"{args.config or 'config/lc2.yaml'}: ok")
+        return 0
+    name = args.config or "config/lc2.yaml"
+    try:
+        lidar_from_config(cfg.sensor)
+    except ConfigError as exc:
+        raise ConfigError(f"{name}: {exc}") from None
+    print(f"{name}: ok")
     return 0

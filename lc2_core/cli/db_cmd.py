@@ -145,7 +145,7 @@ def _source(args: argparse.Namespace, cfg: Any) -> Any:
     if args.data:
         if not args.session:
             raise SourceError("--data needs --session")
-        return DatasetSource(args.data, args.session)
+        return DatasetSource(args.data, args.session, name=args.name)
     if args.images:
         if not args.geotags:
             raise SourceError("--images needs --geotags CSV")

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 from lc2_core.errors import Lc2Error
 
-__all__ = ["COMMANDS", "build_parser", "main"]
+__all__ = ["COMMANDS", "USER_ERRORS", "build_parser", "error_line", "main"]
 
 #: command name -> module providing ``add_parser`` and ``run``.
 COMMANDS: dict[str, str] = {
@@ -43,8 +43,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: errors the user can fix, reported in one line; anything else is a bug (traceback).
+USER_ERRORS = (Lc2Error, OSError)
+
+
+def error_line(exc: Lc2Error | OSError) -> str:
+    """The one-line message of a user-fixable error.
+
+    lc2's own errors (:class:`Lc2Error`) carry their message; an :class:`OSError` from the
+    file system (a missing input, an unwritable output folder, a full disk) is named by its
+    file and reason.
+    """
+    if isinstance(exc, OSError):
+        where = " -> ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
+        reason = exc.strerror or str(exc)
+        return f"{where}: {reason}" if where else reason
+    return str(exc)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run one ``lc2`` command; an :class:`Lc2Error` becomes a one-line message, exit 2."""
+    """Run one ``lc2`` command; a user-fixable error (:func:`error_line`) becomes one line on
+    stderr and exit status 2."""
     with contextlib.suppress(AttributeError, ValueError, io.UnsupportedOperation):
         faulthandler.enable()  # a crash in native code (rclpy, GTSAM, torch) prints stacks
     args = build_parser().parse_args(argv)
@@ -52,8 +71,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
-    except Lc2Error as exc:
-        print(f"lc2 {args.command}: error: {exc}", file=sys.stderr)
+    except USER_ERRORS as exc:
+        log.debug("%s failed", args.command, exc_info=True)
+        print(f"lc2 {args.command}: error: {error_line(exc)}", file=sys.stderr)
         return 2
 
 

@@ -272,12 +272,15 @@ class DatasetSource:
 
     kind = "disparity"
 
-    def __init__(self, path: str | Path, session: str) -> None:
+    def __init__(self, path: str | Path, session: str, *, name: str | None = None) -> None:
+        """``name``: the part name in the database (default the session's); entry names
+        keep the session (``day2/000004``), which says where each image came from."""
         from lc2_core.dataset import open_dataset
 
         ds = open_dataset(path)
         self._session = ds.session(session)
-        self.name = session
+        self.session = session
+        self.name = name or session
         self.description = f"dataset:{Path(path).resolve()}#{session}"
         self.origin: tuple[float, float, float] | None = tuple(ds.origin)  # type: ignore[assignment]
         self.camera = ds.camera
@@ -294,7 +297,7 @@ class DatasetSource:
         disp = self._session.disparity
         for i in range(len(self)):
             yield Sample(np.asarray(disp[i], dtype=np.float32), self._geotags[i],
-                         f"{self.name}/{i:06d}")
+                         f"{self.session}/{i:06d}")
 
 
 class FolderSource:

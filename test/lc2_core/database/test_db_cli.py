@@ -89,13 +89,24 @@ def test_db_cli_refuses_other_model_and_bad_source(tmp_path: Path, setup, capsys
     assert main(["db", "verify", str(tmp_path / "nothing")]) == 1
 
 
-def test_db_cli_mangled_manifest_is_one_line(tmp_path: Path, setup, capsys) -> None:
-    """``db info`` / ``verify`` / ``query`` on a hand-edited manifest: a one-line error
-    naming the file and key (they raised KeyError 'name' / 'sha256')."""
+def test_db_cli_append_name_and_mangled_manifest(tmp_path: Path, setup, capsys) -> None:
+    """``db append --name`` names the part (it was ignored for a dataset session); ``db
+    info`` / ``verify`` / ``query`` on a hand-edited manifest: a one-line error naming the
+    file and key (they raised KeyError 'name' / 'sha256')."""
     ds, margs, disp = setup
     db = tmp_path / "db"
     assert main(["db", "build", "--data", str(ds), "--session", "day3", "--out", str(db),
-                 *margs, "--no-progress"]) == 0
+                 *margs, "--no-progress", "--name", "first"]) == 0
+    assert main(["db", "append", str(db), "--data", str(ds), "--session", "day3", *margs,
+                 "--no-progress", "--name", "again"]) == 0
+    man = json.loads((db / "manifest.json").read_text())
+    assert [p["name"] for p in man["parts"]] == ["first", "again"]
+    assert main(["db", "append", str(db), "--data", str(ds), "--session", "day3", *margs,
+                 "--no-progress"]) == 0  # the session's own name is still free
+    capsys.readouterr()
+    assert main(["db", "append", str(db), "--data", str(ds), "--session", "day2", *margs,
+                 "--no-progress", "--name", "first"]) == 2
+    assert "already has a part named 'first'" in capsys.readouterr().err
     np.save(tmp_path / "q.npy", disp["day3"][0])
     mpath = db / "manifest.json"
     good = json.loads(mpath.read_text())
