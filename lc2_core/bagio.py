@@ -28,7 +28,7 @@ import heapq
 import logging
 import shutil
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Collection, Iterable, Iterator
 from dataclasses import dataclass
 from operator import itemgetter
 from pathlib import Path, PurePath
@@ -319,6 +319,26 @@ class Bag:
             raise BagError(f"bag {self.path} has no topic {', '.join(missing)}; it has "
                            f"{', '.join(self.topics) or 'no topics'}")
         return wanted
+
+    def typed(self, topic: str, types: Collection[str], role: str) -> str:
+        """The normalised name of ``topic``, which must be in the bag with one of ``types``.
+
+        Args:
+            topic: the topic asked for.
+            types: the ROS type names the caller can read (``sensor_msgs/msg/PointCloud2``).
+            role: what the topic is for, for the message (e.g. ``--points-topic``).
+
+        Raises:
+            BagError: the topic is missing, or carries another type (``offline
+                --odom-topic /points`` would otherwise read no odometry and end with 0
+                keyframes; ``--points-topic /camera/disparity`` met an AttributeError).
+        """
+        (name,) = self.select([topic])
+        msgtype = self.topics[name].msgtype
+        if msgtype not in types:
+            raise BagError(f"bag {self.path}: {role} {name} carries {msgtype}, expected "
+                           f"{' or '.join(sorted(types))}")
+        return name
 
     def window(self, start_offset_s: float = 0.0,
                duration_s: float | None = None) -> tuple[int, int | None]:

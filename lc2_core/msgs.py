@@ -21,8 +21,14 @@ from lc2_core.errors import MessageError
 from lc2_core.geometry import matrix_to_quaternion, pose_matrix
 
 __all__ = [
+    "DISPARITY_IMAGE",
+    "IMAGE",
     "IMAGE_ENCODINGS",
+    "NAVSATFIX",
+    "ODOMETRY",
+    "POINTCLOUD2",
     "POINTFIELD_DTYPES",
+    "POSE_TYPES",
     "CloudLayout",
     "ImageLayout",
     "cloud_layout",
@@ -36,6 +42,16 @@ __all__ = [
     "stamp_to_ns",
     "transform_to_matrix",
 ]
+
+#: ROS type names of the messages lc2 decodes (bag topics are checked against them).
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+ODOMETRY = "nav_msgs/msg/Odometry"
+IMAGE = "sensor_msgs/msg/Image"
+DISPARITY_IMAGE = "stereo_msgs/msg/DisparityImage"
+NAVSATFIX = "sensor_msgs/msg/NavSatFix"
+#: the pose-carrying types :func:`pose_to_matrix` reads (through ``.pose`` nesting).
+POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
+              ODOMETRY)
 
 #: sensor_msgs/PointField datatype constant -> numpy type character.
 POINTFIELD_DTYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4",

@@ -47,7 +47,15 @@ import numpy as np
 from lc2_core.config import Config, render_yaml
 from lc2_core.errors import Lc2Error, OfflineError
 from lc2_core.io import atomic_write_json, atomic_write_text
-from lc2_core.msgs import cloud_to_points, image_to_array, pose_to_matrix, stamp_to_ns
+from lc2_core.msgs import (
+    IMAGE,
+    ODOMETRY,
+    POINTCLOUD2,
+    cloud_to_points,
+    image_to_array,
+    pose_to_matrix,
+    stamp_to_ns,
+)
 from lc2_core.trajectory import Trajectory, write_tum
 
 if TYPE_CHECKING:
@@ -174,14 +182,15 @@ class BagInput:
         from lc2_core.bagio import Bag, normalize_topic
 
         with Bag(self.path) as bag:
-            pts, odom = normalize_topic(self.points_topic), normalize_topic(self.odom_topic)
+            pts = bag.typed(self.points_topic, (POINTCLOUD2,), "points topic (--points-topic)")
+            odom = bag.typed(self.odom_topic, (ODOMETRY,), "odometry topic (--odom-topic)")
             disp, truth = normalize_topic(self.disparity_topic), normalize_topic(self.truth_topic)
             topics = [pts, odom]
             if camera_queries:
-                topics.append(disp)
+                topics.append(bag.typed(disp, (IMAGE,), "disparity topic (--disparity-topic)"))
             if truth in bag.topics:
-                topics.append(truth)
-            for topic, _msgtype, _t, msg in bag.messages(bag.select(topics),
+                topics.append(bag.typed(truth, (ODOMETRY,), "ground-truth topic (--gt-topic)"))
+            for topic, _msgtype, _t, msg in bag.messages(topics,
                                                          start_offset_s=self.start_offset_s,
                                                          duration_s=self.duration_s):
                 yield _decode(topic, msg, pts, odom, disp)

@@ -95,3 +95,72 @@ def own_ros_domain(monkeypatch: pytest.MonkeyPatch) -> int:
     monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
     return domain
 
+
+
+def _typed_bag(path: Path, n: int = 5) -> Path:
+    """A tiny mcap bag with lc2's input topics, each of its own type: ``/points``
+    (PointCloud2, 4 points), ``/odom`` (Odometry, moving 1 m per message),
+    ``/camera/disparity`` (Image 32FC1), ``/gnss/fix`` (NavSatFix); ``n`` of each."""
+    import numpy as np
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    t = store.types
+
+    def header(ns: int, frame: str):
+        return t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](
+            sec=ns // 10**9, nanosec=ns % 10**9), frame_id=frame)
+
+    def vec(*v: float):
+        return t["geometry_msgs/msg/Vector3"](x=v[0], y=v[1], z=v[2])
+
+    fields = [t["sensor_msgs/msg/PointField"](name=c, offset=4 * k, datatype=7, count=1)
+              for k, c in enumerate("xyz")]
+    writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    try:
+        topics = {"/points": "sensor_msgs/msg/PointCloud2", "/odom": "nav_msgs/msg/Odometry",
+                  "/camera/disparity": "sensor_msgs/msg/Image",
+                  "/gnss/fix": "sensor_msgs/msg/NavSatFix"}
+        conns = {k: writer.add_connection(k, v, typestore=store) for k, v in topics.items()}
+        for i in range(n):
+            ns = 10**9 + i * 10**8
+            pts = np.array([[5, 0, 0], [0, 5, 0], [-5, 0, 1], [0, -5, -1]], np.float32)
+            msgs = {
+                "/points": t["sensor_msgs/msg/PointCloud2"](
+                    header=header(ns, "base_link"), height=1, width=4, fields=fields,
+                    is_bigendian=False, point_step=12, row_step=48,
+                    data=pts.view(np.uint8).ravel(), is_dense=True),
+                "/odom": t["nav_msgs/msg/Odometry"](
+                    header=header(ns, "odom"), child_frame_id="base_link",
+                    pose=t["geometry_msgs/msg/PoseWithCovariance"](
+                        pose=t["geometry_msgs/msg/Pose"](
+                            position=t["geometry_msgs/msg/Point"](x=float(i), y=0.0, z=0.0),
+                            orientation=t["geometry_msgs/msg/Quaternion"](
+                                x=0.0, y=0.0, z=0.0, w=1.0)),
+                        covariance=np.zeros(36)),
+                    twist=t["geometry_msgs/msg/TwistWithCovariance"](
+                        twist=t["geometry_msgs/msg/Twist"](linear=vec(10, 0, 0),
+                                                           angular=vec(0, 0, 0)),
+                        covariance=np.zeros(36))),
+                "/camera/disparity": t["sensor_msgs/msg/Image"](
+                    header=header(ns, "camera"), height=2, width=2, encoding="32FC1",
+                    is_bigendian=0, step=8, data=np.ones(4, np.float32).view(np.uint8)),
+                "/gnss/fix": t["sensor_msgs/msg/NavSatFix"](
+                    header=header(ns, "camera"), status=t["sensor_msgs/msg/NavSatStatus"](
+                        status=0, service=1), latitude=48.1, longitude=11.5 + 1e-5 * i,
+                    altitude=500.0, position_covariance=np.zeros(9),
+                    position_covariance_type=0),
+            }
+            for topic, msg in msgs.items():
+                writer.write(conns[topic], ns, store.serialize_cdr(msg, topics[topic]))
+    finally:
+        writer.close()
+    return path
+
+
+@pytest.fixture(scope="session")
+def typed_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """:func:`_typed_bag` written once per test session."""
+    return _typed_bag(tmp_path_factory.mktemp("typed") / "bag")

@@ -405,6 +405,7 @@ class BagSource:
                  max_gap_s: float = 0.5) -> None:
         from lc2_core.bagio import Bag
         from lc2_core.errors import BagError
+        from lc2_core.msgs import DISPARITY_IMAGE, IMAGE, NAVSATFIX, POSE_TYPES
 
         if (fix_topic is None) == (pose_topic is None):
             raise SourceError("give exactly one of a NavSatFix topic and a pose topic")
@@ -415,8 +416,12 @@ class BagSource:
                            f"{fix_topic or pose_topic}"
         try:
             with Bag(self.path) as b:
+                topic = b.typed(image_topic, (IMAGE, DISPARITY_IMAGE), "image topic (--topic)")
+                if fix_topic is not None:
+                    fix_topic = b.typed(fix_topic, (NAVSATFIX,), "fix topic (--fix-topic)")
+                else:
+                    pose_topic = b.typed(pose_topic, POSE_TYPES, "pose topic (--pose-topic)")
                 stamps, values = self._read_tags(b, fix_topic, pose_topic)
-                topic = b.select([image_topic])[0]
                 self.count = b.topics[topic].count
                 self.msgtype = b.topics[topic].msgtype
         except BagError as exc:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -162,3 +163,26 @@ def test_a_bag_without_the_input_topics_is_refused(town: dict, real_data: Path) 
     nav2 = real_data / "nav2_odometry" / "nav2_turtlebot.mcap"
     with pytest.raises(BagError, match="has no topic /points"):
         run_offline(BagInput(nav2), town["cfg"], progress=False)
+
+
+@pytest.mark.parametrize(("options", "message"), [
+    ({"points_topic": "/camera/disparity"}, "points topic (--points-topic) /camera/disparity "
+                                            "carries sensor_msgs/msg/Image, expected "
+                                            "sensor_msgs/msg/PointCloud2"),
+    ({"odom_topic": "/gnss/fix"}, "odometry topic (--odom-topic) /gnss/fix carries "
+                                  "sensor_msgs/msg/NavSatFix, expected nav_msgs/msg/Odometry"),
+    # read as odometry it gave no odometry at all: exit 0 with 0 keyframes
+    ({"odom_topic": "/points"}, "odometry topic (--odom-topic) /points carries "
+                                "sensor_msgs/msg/PointCloud2"),
+    ({"truth_topic": "/points"}, "ground-truth topic (--gt-topic) /points carries"),
+])
+def test_a_topic_of_the_wrong_type_is_refused(typed_bag: Path, options: dict,
+                                              message: str) -> None:
+    from lc2_core.errors import BagError
+    from lc2_core.offline import BagInput
+
+    assert sum(1 for _ in BagInput(typed_bag).events()) == 10  # the right topics read
+    with pytest.raises(BagError, match=re.escape(message)):
+        next(iter(BagInput(typed_bag, **options).events()))
+    with pytest.raises(BagError, match="disparity topic"):
+        next(iter(BagInput(typed_bag, disparity_topic="/odom").events(camera_queries=True)))

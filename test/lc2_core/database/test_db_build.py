@@ -5,6 +5,7 @@ here), SGBM stereo, and append."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -370,3 +371,22 @@ def test_db_query_files_range_and_disparity(tmp_path: Path, model) -> None:
     np.testing.assert_allclose(disp, _query(model, pano), atol=1e-6)
     with pytest.raises(SourceError, match="does not exist"):
         query_files([tmp_path / "missing.png"])
+
+
+def test_db_bag_source_refuses_topics_of_the_wrong_type(typed_bag: Path) -> None:
+    """``db build --bag B --topic /points`` / ``--fix-topic /odom``: a SourceError naming
+    the topic and both types (they met an AttributeError while reading)."""
+    assert len(BagSource(typed_bag, "/camera/disparity", pose_topic="/odom")) == 5
+    assert len(BagSource(typed_bag, "camera/disparity", fix_topic="gnss/fix")) == 5
+    for kwargs, message in [
+        ({"image_topic": "/points", "fix_topic": "/gnss/fix"},
+         "image topic (--topic) /points carries sensor_msgs/msg/PointCloud2, expected "
+         "sensor_msgs/msg/Image or stereo_msgs/msg/DisparityImage"),
+        ({"image_topic": "/camera/disparity", "fix_topic": "/odom"},
+         "fix topic (--fix-topic) /odom carries nav_msgs/msg/Odometry, expected "
+         "sensor_msgs/msg/NavSatFix"),
+        ({"image_topic": "/camera/disparity", "pose_topic": "/gnss/fix"},
+         "pose topic (--pose-topic) /gnss/fix carries sensor_msgs/msg/NavSatFix"),
+    ]:
+        with pytest.raises(SourceError, match=re.escape(message)):
+            BagSource(typed_bag, **kwargs)
