@@ -50,6 +50,7 @@ __all__ = [
     "default_config_path",
     "flatten",
     "flatten_mapping",
+    "is_ros_form",
     "load_config",
     "render_yaml",
     "unflatten",
@@ -657,6 +658,20 @@ def config_from_dict(data: Mapping[str, Any] | None) -> Config:
     return Config(**{k: _build_section(k, hints[k], v or {}) for k, v in data.items()})
 
 
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    """One line for a YAML error: what and where (PyYAML's own text spans several)."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+    return problem + (f" at line {mark.line + 1}, column {mark.column + 1}" if mark else "")
+
+
+def is_ros_form(raw: Any) -> bool:
+    """Whether parsed YAML is a ROS parameters file (``<node>: {ros__parameters: ...}`` at
+    the top, e.g. the shipped ``/**:`` form) rather than the plain section tree."""
+    return isinstance(raw, Mapping) and bool(raw) and all(
+        isinstance(v, Mapping) and "ros__parameters" in v for v in raw.values())
+
+
 def load_config(path: str | Path | None = None,
                 overrides: Mapping[str, Any] | None = None) -> Config:
     """Load a YAML config over the defaults, then apply dotted ``overrides``.
@@ -679,10 +694,8 @@ def load_config(path: str | Path | None = None,
         raise ConfigError(f"config {path} is not a text (UTF-8) file: {exc.reason} at byte "
                           f"{exc.start}") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"config {path} is not valid YAML: {exc}") from exc
-    if isinstance(raw, Mapping) and raw and all(
-        isinstance(v, Mapping) and "ros__parameters" in v for v in raw.values()
-    ):
+        raise ConfigError(f"config {path} is not valid YAML: {_yaml_problem(exc)}") from exc
+    if is_ros_form(raw):
         merged: dict[str, Any] = {}
         for node in raw.values():
             merged.update(flatten_mapping(node["ros__parameters"]))

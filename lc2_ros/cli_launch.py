@@ -33,10 +33,16 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run until Ctrl-C / SIGTERM; exit status 1 when a node cannot start."""
-    from lc2_ros.launcher import run_in_process, run_processes
+    """Run until Ctrl-C / SIGTERM; exit status 1 when a node cannot start.
 
-    if args.processes:
-        return run_processes(args.params_file, args.remap, args.ros_args)
-    return run_in_process(args.params_file, args.remap, args.ros_args, executor=args.executor,
-                          threads=args.threads)
+    The params file is validated first, as ``lc2 config check`` does (a misspelled key is
+    refused, exit 2), and a plain config tree is handed to ROS in the ``/**`` form
+    (:func:`~lc2_ros.launcher.ros_params_file`).
+    """
+    from lc2_ros.launcher import ros_params_file, run_in_process, run_processes
+
+    with ros_params_file(args.params_file) as params:
+        if args.processes:
+            return run_processes(params, args.remap, args.ros_args)
+        return run_in_process(params, args.remap, args.ros_args, executor=args.executor,
+                              threads=args.threads)

@@ -30,18 +30,21 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from lc2_core.config import default_config_path
+import yaml
+
+from lc2_core.config import default_config_path, is_ros_form, load_config, render_yaml
 from lc2_core.errors import ConfigError, Lc2Error
 from lc2_ros.middleware import use_shipped_profile
 
-__all__ = ["EXECUTORS", "NODES", "NodeSpinner", "create_nodes", "ros_arguments",
-           "run_in_process", "run_processes"]
+__all__ = ["EXECUTORS", "NODES", "NodeSpinner", "NodeStartError", "create_nodes", "ros_arguments",
+           "ros_params_file", "run_in_process", "run_processes"]
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +60,34 @@ _PR_SET_PDEATHSIG = 1
 
 #: in-process executor set-ups (:class:`NodeSpinner`), the measured fastest first.
 EXECUTORS = ("per_node", "single", "multi")
+
+
+@contextlib.contextmanager
+def ros_params_file(params_file: str | Path | None = None) -> Iterator[Path]:
+    """The parameters file to hand to ROS for ``params_file``, validated as ``lc2 config
+    check`` validates it.
+
+    A misspelled key (``keyframe.distanse_m``) or section (``nodez``), a YAML syntax error
+    or a binary file is a :class:`ConfigError` here: ROS would ignore the first two (the
+    nodes ran with defaults) and fail the others with an ``RCLError`` traceback. A file
+    already in ROS form (``/**: ros__parameters:``, or per-node sections) is used as it is;
+    a plain section tree, which the CLI reads, is given to ROS as the validated config
+    rendered in the ``/**`` form, in a temporary file that lives as long as the context.
+
+    Raises:
+        ConfigError: the file does not exist or is not a valid lc2 config.
+    """
+    path = Path(params_file) if params_file else default_config_path()
+    if not path.is_file():
+        raise ConfigError(f"params file {path} does not exist")
+    cfg = load_config(path)
+    if is_ros_form(yaml.safe_load(path.read_text())):
+        yield path
+        return
+    with tempfile.TemporaryDirectory(prefix="lc2-params-") as tmp:
+        wrapped = Path(tmp) / path.name
+        wrapped.write_text(render_yaml(cfg, ros=True))
+        yield wrapped
 
 
 def ros_arguments(params_file: str | Path | None = None, remaps: Sequence[str] = (),
@@ -78,6 +109,11 @@ def ros_arguments(params_file: str | Path | None = None, remaps: Sequence[str] =
     return args + list(extra)
 
 
+class NodeStartError(Lc2Error):
+    """A node's constructor failed with an error that is not lc2's own (e.g. a library
+    error reading a file it was pointed at); the message names the node and the error."""
+
+
 def create_nodes(context: Any, names: Sequence[str] | None = None) -> list[Any]:
     """Construct the named nodes (default all four) in ``context``.
 
@@ -85,17 +121,23 @@ def create_nodes(context: Any, names: Sequence[str] | None = None) -> list[Any]:
     the ones already built are destroyed and the error is raised.
 
     Raises:
-        Lc2Error: a node could not start (its message names the key or file).
+        Lc2Error: a node could not start (its message names the key or file); an error
+            that is not an :class:`Lc2Error` comes as :class:`NodeStartError` (the launcher
+            then prints one line, not a traceback: it is logged at debug level).
     """
     nodes: list[Any] = []
+    name = ""
     try:
         for name in names or NODES:
             module, cls = NODES[name].split(":")
             nodes.append(getattr(importlib.import_module(module), cls)(context=context))
-    except BaseException:
+    except BaseException as exc:
         for node in nodes:
             node.destroy_node()
-        raise
+        if isinstance(exc, Lc2Error) or not isinstance(exc, Exception):
+            raise
+        log.debug("%s failed to start", name, exc_info=True)
+        raise NodeStartError(f"{name}: {type(exc).__name__}: {exc}") from exc
     return nodes
 
 

@@ -129,8 +129,79 @@ def test_launch_with_a_bad_parameter_fails_with_one_line(tmp_path: Path, tiny_mo
     params.write_text(params.read_text().replace("qos_depth: 10", "qos_depth: -3"))
     proc = _launch(params)
     out, _ = proc.communicate(timeout=60)
-    assert proc.returncode == 1
+    assert proc.returncode == 2  # refused before any node starts, as lc2 config check does
     assert "nodes.qos_depth: -3 is out of range (must be >= 1)" in out
+    assert "Traceback" not in out
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("keyframe:\n  distanse_m: 2.0\n", "unknown key(s) keyframe.distanse_m"),
+    ("/**:\n  ros__parameters:\n    keyframe:\n      distanse_m: 2.0\n",
+     "unknown key(s) keyframe.distanse_m"),
+    ("nodez:\n  map_frame: map\n", "unknown section(s) nodez"),
+    ("keyframe: [distance_m: 2\n", "is not valid YAML: expected ',' or ']', but got "
+                                    "'<stream end>' at line 2, column 1"),
+    (b"\x89PNG\r\n\x1a\n\x00\xff\xfe", "is not a text (UTF-8) file"),
+])
+def test_launch_refuses_a_params_file_config_check_refuses(tmp_path: Path, text: str | bytes,
+                                                           message: str, capsys) -> None:
+    """ROS ignored misspelled keys (the nodes ran with defaults) and failed on bad YAML
+    with an RCLError traceback; now both are one line, exit 2, before any node starts."""
+    from lc2_core.cli.main import main
+
+    params = tmp_path / "params.yaml"
+    if isinstance(text, bytes):
+        params.write_bytes(text)
+    else:
+        params.write_text(text)
+    assert main(["launch", "--params-file", str(params)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and str(params) in err[0]
+    assert main(["config", "check", "--config", str(params)]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_a_plain_params_file_reaches_the_nodes(tmp_path: Path) -> None:
+    """A plain section tree (what the CLI reads) is given to ROS in the /** form."""
+    import rclpy
+    from rclpy.context import Context
+
+    from lc2_ros.launcher import ros_params_file
+    from lc2_ros.params import declare_config
+
+    plain = tmp_path / "plain.yaml"
+    plain.write_text("keyframe:\n  distance_m: 2.5\nnodes:\n  qos_depth: 7\n")
+    with ros_params_file(plain) as path:
+        assert path != plain and "\n/**:\n  ros__parameters:\n" in path.read_text()
+        context = Context()
+        rclpy.init(args=ros_arguments(path), context=context)
+        try:
+            node = rclpy.create_node("plain_params_probe", context=context,
+                                     automatically_declare_parameters_from_overrides=False)
+            cfg = declare_config(node)
+            node.destroy_node()
+        finally:
+            context.try_shutdown()
+    assert not path.exists()  # the temporary file goes with the context
+    assert (cfg.keyframe.distance_m, cfg.nodes.qos_depth) == (2.5, 7)
+    ros_form = tmp_path / "ros.yaml"
+    ros_form.write_text(render_yaml())
+    with ros_params_file(ros_form) as path:
+        assert path == ros_form  # a ROS-form file is used as it is
+
+
+def test_launch_with_a_corrupt_graph_state_fails_with_one_line(
+        tmp_path: Path, tiny_model_dir: Path, tiny_database: Path) -> None:
+    """The pose-graph node cannot load nodes.graph_path: one fatal line naming the node
+    and the error, exit 1 (a truncated file gave a 44-line BadZipFile traceback)."""
+    graph = tmp_path / "graph.npz"
+    graph.write_bytes(b"PK\x03\x04" + bytes(40))
+    params = _params_file(tmp_path, tiny_model_dir, tiny_database, graph_path=str(graph))
+    proc = _launch(params)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 1, out[-3000:]
+    fatal = [ln for ln in out.splitlines() if "FATAL" in ln]
+    assert len(fatal) == 1 and "cannot start" in fatal[0] and "graph" in fatal[0], out[-3000:]
     assert "Traceback" not in out
 
 
