@@ -37,7 +37,13 @@ from typing import Any
 import numpy as np
 
 from lc2_core.errors import DatasetError, TrajectoryError
-from lc2_core.io import atomic_save_npy, atomic_write_json, atomic_write_text
+from lc2_core.io import (
+    atomic_save_npy,
+    atomic_write_json,
+    atomic_write_text,
+    clean_stale_staging,
+    staging_prefix,
+)
 from lc2_core.sensors import LidarModel
 from lc2_core.trajectory import Trajectory, read_tum, write_tum
 
@@ -537,7 +543,8 @@ class DatasetWriter:
         if self.path.exists() and not overwrite:
             raise DatasetError(f"{self.path} exists (pass overwrite to replace it)")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", suffix=".tmp",
+        clean_stale_staging(self.path.parent)  # what a killed writer left
+        self.tmp = Path(tempfile.mkdtemp(prefix=staging_prefix(self.path.name), suffix=".tmp",
                                          dir=self.path.parent))
         self.lidar, self.camera = lidar, camera
         lat, lon, alt = (float(v) for v in origin)

@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from lc2_core.database.errors import DatabaseError, EncoderMismatchError, IntegrityError
-from lc2_core.io import atomic_open, atomic_write_json
+from lc2_core.io import atomic_open, atomic_write_json, clean_stale_staging, staging_prefix
 
 __all__ = [
     "FORMAT",
@@ -630,7 +630,9 @@ def _staging(path: Path, fresh: bool) -> Iterator[tuple[Path, list[str]]]:
     written: list[str] = []
     if fresh:
         path.parent.mkdir(parents=True, exist_ok=True)
-        stage = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+        clean_stale_staging(path.parent)  # what a killed build left
+        stage = Path(tempfile.mkdtemp(prefix=staging_prefix(path.name), suffix=".tmp",
+                                      dir=path.parent))
         try:
             yield stage, written
             _fsync_dir(stage)

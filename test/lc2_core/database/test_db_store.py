@@ -4,6 +4,7 @@ identity, search and the radius prior, on descriptors with known geometry."""
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -378,3 +379,38 @@ def test_db_every_mangled_manifest_key_is_a_database_error(tmp_path: Path) -> No
     mpath.write_text(json.dumps(escape))
     with pytest.raises(DatabaseError, match="not an lc2 database file name"):
         load_database(db.path)
+
+
+def test_db_kill_9_during_a_fresh_build_is_cleaned_by_the_next(tmp_path: Path) -> None:
+    """A build killed with -9 leaves its staging folder beside the database; the next
+    build there removes it (once its writer is gone and it is past the grace period)."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    from lc2_core.io import STALE_GRACE_S
+
+    root = Path(__file__).resolve().parents[3]
+    code = textwrap.dedent(f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from test_db_store import ENC, ORIGIN, _part
+        from lc2_core.database import create_database, store
+        real = store._write_npy
+        def dying(directory, fname, array):
+            entry = real(directory, fname, array)
+            os.kill(os.getpid(), signal.SIGKILL)  # after the first file is written
+        store._write_npy = dying
+        create_database({str(tmp_path / "db")!r}, _part("a", 5, 0), ENC, ORIGIN)
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], cwd=root, check=False,
+                          env={**os.environ, "PYTHONPATH": str(root)})
+    assert proc.returncode == -9
+    (stage,) = list(tmp_path.iterdir())
+    assert stage.name.startswith(".db.") and stage.name.endswith(".tmp") and stage.is_dir()
+    old = time.time() - STALE_GRACE_S - 5
+    os.utime(stage, (old, old))
+    create_database(tmp_path / "db", _part("a", 5, 0), ENC, ORIGIN)
+    assert [p.name for p in tmp_path.iterdir()] == ["db"]
+    assert verify_database(tmp_path / "db").ok
