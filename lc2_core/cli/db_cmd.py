@@ -161,7 +161,9 @@ def _source(args: argparse.Namespace, cfg: Any) -> Any:
 def _summary(db: Any) -> str:
     man = db.manifest
     lines = [f"{db.path}: {len(db)} entries, {db.dim}-D {db.modality} descriptors "
-             f"({db.descriptors.nbytes / len(db):.0f} B/entry), index {db.index_kind}",
+             f"({db.descriptors.nbytes / len(db):.0f} B/entry), index {db.index_kind}"
+             + (f" (NOT USED, it does not match the descriptors: {db.index_problem}; "
+                f"searching exactly)" if db.index_problem else ""),
              f"  encoder {db.encoder.name} weights sha256 {db.encoder.weights_sha256}",
              f"  origin {db.origin if db.origin else 'none (local coordinates)'}",
              f"  format {man['format']} v{man['version']}, created {man.get('created')}, "

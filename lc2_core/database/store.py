@@ -34,6 +34,7 @@ import fcntl
 import hashlib
 import io
 import json
+import logging
 import math
 import os
 import re
@@ -54,6 +55,7 @@ from lc2_core.io import atomic_open, atomic_write_json, clean_stale_staging, sta
 __all__ = [
     "FORMAT",
     "GEOTAG_COLUMNS",
+    "INDEX_CHECK_SAMPLES",
     "VERSION",
     "Database",
     "EncoderInfo",
@@ -75,6 +77,8 @@ _OWNED = re.compile(r"^(p\d{4}-[0-9a-f]{8}-(descriptors|geotags|names|structure)
                     r"|index-(ivf|hnsw)-[0-9a-f]{8}\.faiss)$")
 _UNIT_TOL = 1e-3
 _LOCK = ".lc2-writer.lock"
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -434,11 +438,14 @@ class Database:
         ann: the deserialised faiss index when the database has one, else ``None``.
         structure: (N, P, 2) float16 structure points for registration (NaN = padding)
             when every part has them, else ``None``.
+        index_problem: why the stored ANN index was not used (it failed the check against
+            the descriptors on load; search is then exact), else ``None``.
     """
 
     def __init__(self, path: Path, manifest: dict[str, Any], descriptors: np.ndarray,
                  geotags: np.ndarray, names_raw: np.ndarray, ann: Any | None,
-                 structure: np.ndarray | None = None) -> None:
+                 structure: np.ndarray | None = None, index_problem: str | None = None
+                 ) -> None:
         self.path = path
         self.manifest = manifest
         self.descriptors = descriptors
@@ -446,6 +453,7 @@ class Database:
         self.names_raw = names_raw
         self.ann = ann
         self.structure = structure
+        self.index_problem = index_problem
         self._tree: Any = None
 
     def __len__(self) -> int:
@@ -603,7 +611,7 @@ def load_database(path: str | Path, *, encoder: Any | None = None,
     if encoder is not None:
         _check_encoder(man, path, EncoderInfo.of(encoder, man["modality"]))
     desc, geo, names, structure = _load_parts(path, man, verify)
-    ann = None
+    ann, index_problem = None, None
     if man.get("index"):
         from lc2_core.database.search import read_index_file
 
@@ -613,7 +621,49 @@ def load_database(path: str | Path, *, encoder: Any | None = None,
         if ann.ntotal != man["count"] or ann.d != man["dim"]:
             raise IntegrityError(f"{path}: index holds {ann.ntotal} x {ann.d}, database is "
                                  f"{man['count']} x {man['dim']}")
-    return Database(path, man, desc, geo, names, ann, structure)
+        index_problem = _index_mismatch(ann, desc)
+        if index_problem is not None:
+            log.warning("%s: the stored %s index does not match the descriptors (%s); "
+                        "searching exactly instead. Rebuild it: lc2 db index %s --kind %s",
+                        path, man["index"]["kind"], index_problem, path, man["index"]["kind"])
+            ann = None
+    return Database(path, man, desc, geo, names, ann, structure, index_problem)
+
+
+#: stored descriptors queried against a loaded ANN index to check it (evenly spaced).
+INDEX_CHECK_SAMPLES = 64
+_INDEX_CHECK_K = 8
+_SCORE_TOL = 1e-3
+
+
+def _index_mismatch(ann: Any, descriptors: np.ndarray) -> str | None:
+    """Why the ANN index does not index ``descriptors``, or ``None`` when it does.
+
+    The sha256 in the manifest only proves the file is the one the manifest names, not
+    that it was built from these descriptors (a crafted or mixed-up index has a correct
+    checksum when the manifest is rewritten with it). So a deterministic sample of stored
+    descriptors is searched: every id returned must score (its stored descriptor . query)
+    what the index says, and nearly every query must find itself (score 1).
+    """
+    n = descriptors.shape[0]
+    rows = np.unique(np.linspace(0, n - 1, min(n, INDEX_CHECK_SAMPLES)).astype(np.int64))
+    queries = np.ascontiguousarray(descriptors[rows])
+    scores, ids = ann.search(queries, min(_INDEX_CHECK_K, n))
+    scores, ids = np.asarray(scores, dtype=np.float64), np.asarray(ids, dtype=np.int64)
+    valid = (ids >= 0) & (ids < n)
+    if not valid[:, 0].all():
+        return "it returns no entry for stored descriptors"
+    true = np.einsum("qd,qkd->qk", queries.astype(np.float64),
+                     descriptors[np.where(valid, ids, 0)].astype(np.float64))
+    wrong = valid & (np.abs(true - scores) > _SCORE_TOL)
+    if wrong.any():
+        q, k = np.argwhere(wrong)[0]
+        return (f"entry {int(ids[q, k])} scores {scores[q, k]:.4f} in the index but "
+                f"{true[q, k]:.4f} by its stored descriptor")
+    found = (scores[:, 0] >= 1.0 - _SCORE_TOL).mean()
+    if found < 0.9:
+        return f"only {found:.0%} of {rows.size} stored descriptors retrieve themselves"
+    return None
 
 
 # ------------------------------------------------------------------------------- writing
@@ -804,8 +854,13 @@ def _append_locked(path: Path, part: PartData, encoder: EncoderInfo) -> None:
         if man.get("index"):
             old = man["index"]
             del man["files"][old["file"]]
-            man["index"], entry, _ = _write_ann(stage, written, part.descriptors,
-                                                old["params"], base=db.ann)
+            if db.ann is not None:  # extend it with the new vectors
+                man["index"], entry, _ = _write_ann(stage, written, part.descriptors,
+                                                    old["params"], base=db.ann)
+            else:  # it failed the check on load: rebuild it from every descriptor
+                man["index"], entry, _ = _write_ann(
+                    stage, written, np.concatenate([db.descriptors, part.descriptors]),
+                    {**old["params"], "kind": old["kind"]})
             man["files"].update(entry)
         _commit(path, stage, man, False)
 
@@ -859,6 +914,9 @@ def verify_database(path: str | Path) -> VerifyReport:
     if db.origin is not None and not np.isfinite(db.latlonalt[:, :2]).all():
         problems.append("some entries have a non-finite lat, lon although the database "
                         "has a geodetic origin")
+    if db.index_problem is not None:
+        problems.append(f"the {db.index_kind} index does not match the descriptors "
+                        f"({db.index_problem}); rebuild it with lc2 db index")
     names = [p["name"] for p in man["parts"]]
     if len(set(names)) != len(names):
         problems.append(f"duplicate part names: {names}")

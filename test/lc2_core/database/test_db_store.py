@@ -414,3 +414,40 @@ def test_db_kill_9_during_a_fresh_build_is_cleaned_by_the_next(tmp_path: Path) -
     create_database(tmp_path / "db", _part("a", 5, 0), ENC, ORIGIN)
     assert [p.name for p in tmp_path.iterdir()] == ["db"]
     assert verify_database(tmp_path / "db").ok
+
+
+@pytest.mark.parametrize("kind", ["hnsw", "ivf"])
+def test_db_crafted_index_with_a_correct_checksum_is_not_used(tmp_path: Path, kind: str,
+                                                              caplog) -> None:
+    """An index file swapped for one over other vectors, its sha256 written into the
+    manifest: it loaded and returned wrong matches. Now the load-time cross-check against
+    the stored descriptors refuses it (exact search, a warning, verify INVALID) and the
+    next append rebuilds it from the descriptors."""
+    import hashlib
+
+    from lc2_core.database.search import build_index, serialize_index
+
+    part = _part("a", 200, 0)
+    db = create_database(tmp_path / "db", part, ENC, ORIGIN, index={"kind": kind})
+    assert db.index_problem is None and db.ann is not None
+    good = search(db, part.descriptors, 1).indices[:, 0]
+    assert (good == np.arange(200)).mean() >= 0.99
+    forged, _ = build_index(part.descriptors[::-1].copy(), db.manifest["index"]["params"])
+    blob = serialize_index(forged)
+    mpath = db.path / "manifest.json"
+    man = json.loads(mpath.read_text())
+    (db.path / man["index"]["file"]).write_bytes(blob)
+    man["files"][man["index"]["file"]].update(sha256=hashlib.sha256(blob).hexdigest(),
+                                              bytes=len(blob))
+    mpath.write_text(json.dumps(man))
+    with caplog.at_level("WARNING", logger="lc2_core.database.store"):
+        got = load_database(db.path, encoder=ENC)
+    assert got.ann is None and "scores" in got.index_problem
+    assert "does not match the descriptors" in caplog.text and "lc2 db index" in caplog.text
+    np.testing.assert_array_equal(search(got, part.descriptors, 1).indices[:, 0],
+                                  np.arange(200))  # exact: every entry finds itself
+    report = verify_database(db.path)
+    assert not report.ok and "index does not match the descriptors" in report.problems[0]
+    grown = append_database(db.path, _part("b", 50, 1, x0=1000.0), ENC)
+    assert grown.index_problem is None and grown.ann is not None and grown.ann.ntotal == 250
+    assert verify_database(db.path).ok
