@@ -44,11 +44,13 @@ __all__ = [
     "SimConfig",
     "SimMonoConfig",
     "TrainConfig",
+    "check_key",
     "config_from_dict",
     "config_to_dict",
     "default_config_path",
     "flatten",
     "flatten_mapping",
+    "is_ros_form",
     "load_config",
     "render_yaml",
     "unflatten",
@@ -662,6 +664,24 @@ def _build_section(name: str, cls: type, values: Mapping[str, Any]) -> Any:
     return cls(**kwargs)
 
 
+def check_key(key: str, value: Any) -> Any:
+    """Validate one value for the dotted ``key`` (``section.field``) as a config file's would
+    be: its type, bounds and choices; returns it coerced (an int for a float key -> float).
+
+    Raises:
+        ConfigError: an unknown key, or a value the key does not accept (names the key).
+    """
+    section, _, name = key.partition(".")
+    sections = {f.name: f for f in dataclasses.fields(Config)}
+    if section not in sections:
+        raise ConfigError(f"{key}: unknown section {section!r}")
+    cls = typing.get_type_hints(Config)[section]
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    if name not in fields:
+        raise ConfigError(f"{key}: unknown key")
+    return _check_value(key, value, typing.get_type_hints(cls)[name], fields[name].metadata)
+
+
 def config_from_dict(data: Mapping[str, Any] | None) -> Config:
     """Build a validated :class:`Config` from a nested mapping (missing keys keep defaults).
 
@@ -678,6 +698,20 @@ def config_from_dict(data: Mapping[str, Any] | None) -> Config:
         raise ConfigError(f"config: unknown section(s) {', '.join(unknown)}; "
                           f"known: {', '.join(sections)}")
     return Config(**{k: _build_section(k, hints[k], v or {}) for k, v in data.items()})
+
+
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    """One line for a YAML error: what and where (PyYAML's own text spans several)."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+    return problem + (f" at line {mark.line + 1}, column {mark.column + 1}" if mark else "")
+
+
+def is_ros_form(raw: Any) -> bool:
+    """Whether parsed YAML is a ROS parameters file (``<node>: {ros__parameters: ...}`` at
+    the top, e.g. the shipped ``/**:`` form) rather than the plain section tree."""
+    return isinstance(raw, Mapping) and bool(raw) and all(
+        isinstance(v, Mapping) and "ros__parameters" in v for v in raw.values())
 
 
 def load_config(path: str | Path | None = None,
@@ -698,11 +732,12 @@ def load_config(path: str | Path | None = None,
         raw = yaml.safe_load(path.read_text()) or {}
     except OSError as exc:
         raise ConfigError(f"cannot read config {path}: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config {path} is not a text (UTF-8) file: {exc.reason} at byte "
+                          f"{exc.start}") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"config {path} is not valid YAML: {exc}") from exc
-    if isinstance(raw, Mapping) and raw and all(
-        isinstance(v, Mapping) and "ros__parameters" in v for v in raw.values()
-    ):
+        raise ConfigError(f"config {path} is not valid YAML: {_yaml_problem(exc)}") from exc
+    if is_ros_form(raw):
         merged: dict[str, Any] = {}
         for node in raw.values():
             merged.update(flatten_mapping(node["ros__parameters"]))

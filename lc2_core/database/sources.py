@@ -272,12 +272,15 @@ class DatasetSource:
 
     kind = "disparity"
 
-    def __init__(self, path: str | Path, session: str) -> None:
+    def __init__(self, path: str | Path, session: str, *, name: str | None = None) -> None:
+        """``name``: the part name in the database (default the session's); entry names
+        keep the session (``day2/000004``), which says where each image came from."""
         from lc2_core.dataset import open_dataset
 
         ds = open_dataset(path)
         self._session = ds.session(session)
-        self.name = session
+        self.session = session
+        self.name = name or session
         self.description = f"dataset:{Path(path).resolve()}#{session}"
         self.origin: tuple[float, float, float] | None = tuple(ds.origin)  # type: ignore[assignment]
         self.camera = ds.camera
@@ -294,7 +297,7 @@ class DatasetSource:
         disp = self._session.disparity
         for i in range(len(self)):
             yield Sample(np.asarray(disp[i], dtype=np.float32), self._geotags[i],
-                         f"{self.name}/{i:06d}")
+                         f"{self.session}/{i:06d}")
 
 
 class FolderSource:
@@ -402,6 +405,7 @@ class BagSource:
                  max_gap_s: float = 0.5) -> None:
         from lc2_core.bagio import Bag
         from lc2_core.errors import BagError
+        from lc2_core.msgs import DISPARITY_IMAGE, IMAGE, NAVSATFIX, POSE_TYPES
 
         if (fix_topic is None) == (pose_topic is None):
             raise SourceError("give exactly one of a NavSatFix topic and a pose topic")
@@ -412,8 +416,12 @@ class BagSource:
                            f"{fix_topic or pose_topic}"
         try:
             with Bag(self.path) as b:
+                topic = b.typed(image_topic, (IMAGE, DISPARITY_IMAGE), "image topic (--topic)")
+                if fix_topic is not None:
+                    fix_topic = b.typed(fix_topic, (NAVSATFIX,), "fix topic (--fix-topic)")
+                else:
+                    pose_topic = b.typed(pose_topic, POSE_TYPES, "pose topic (--pose-topic)")
                 stamps, values = self._read_tags(b, fix_topic, pose_topic)
-                topic = b.select([image_topic])[0]
                 self.count = b.topics[topic].count
                 self.msgtype = b.topics[topic].msgtype
         except BagError as exc:

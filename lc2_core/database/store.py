@@ -34,6 +34,8 @@ import fcntl
 import hashlib
 import io
 import json
+import logging
+import math
 import os
 import re
 import secrets
@@ -48,11 +50,12 @@ from typing import Any
 import numpy as np
 
 from lc2_core.database.errors import DatabaseError, EncoderMismatchError, IntegrityError
-from lc2_core.io import atomic_open, atomic_write_json
+from lc2_core.io import atomic_open, atomic_write_json, clean_stale_staging, staging_prefix
 
 __all__ = [
     "FORMAT",
     "GEOTAG_COLUMNS",
+    "INDEX_CHECK_SAMPLES",
     "UNIT_TOL",
     "VERSION",
     "Database",
@@ -76,6 +79,8 @@ _OWNED = re.compile(r"^(p\d{4}-[0-9a-f]{8}-(descriptors|geotags|names|structure)
 #: Largest deviation of a descriptor norm from 1 (stored parts and queries alike).
 UNIT_TOL = 1e-3
 _LOCK = ".lc2-writer.lock"
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -327,12 +332,77 @@ def read_manifest(path: str | Path) -> dict[str, Any]:
     if man["geotag_columns"] != list(GEOTAG_COLUMNS):
         raise DatabaseError(f"{mpath}: geotag columns {man['geotag_columns']} are not "
                             f"{list(GEOTAG_COLUMNS)}")
-    for part in man["parts"]:
-        if not (isinstance(part, dict) and isinstance(part.get("count"), int)
-                and isinstance(part.get("files"), dict)
-                and all(f in man["files"] for f in part["files"].values())):
-            raise DatabaseError(f"{mpath}: malformed part entry {part!r}")
+    _check_nested(man, mpath)
     return man
+
+
+_NUMBER = (int, float)
+_ENCODER_KEYS = {"name": str, "weights_sha256": str, "dim": int, "modality": str}
+_FILE_KEYS = {"sha256": str, "bytes": int}
+_NPY_KEYS = {**_FILE_KEYS, "dtype": str, "shape": list}
+_PART_KEYS = {"name": str, "source": str, "count": int, "files": dict}
+_INDEX_KEYS = {"kind": str, "file": str, "params": dict}
+#: index kind -> the search parameter :func:`~lc2_core.database.search.read_index_file` sets.
+_INDEX_PARAM = {"ivf": "nprobe", "hnsw": "ef_search"}
+
+
+def _fields(mpath: Path, where: str, obj: Any, keys: Mapping[str, type | tuple[type, ...]]
+            ) -> None:
+    """``obj`` must be a mapping holding every key of ``keys`` with a value of its type
+    (``bool`` is not a number here, and numbers must be finite and counts >= 0)."""
+    if not isinstance(obj, dict):
+        raise DatabaseError(f"{mpath}: {where} must be a mapping, got {obj!r}")
+    for key, typ in keys.items():
+        value = obj.get(key)
+        names = typ.__name__ if isinstance(typ, type) else "number"
+        if not isinstance(value, typ) or isinstance(value, bool):
+            raise DatabaseError(f"{mpath}: {where}: key {key!r} missing or not a {names} "
+                                f"(got {value!r})")
+        if isinstance(value, int | float) and not (math.isfinite(value) and
+                                                   (typ is not int or value >= 0)):
+            raise DatabaseError(f"{mpath}: {where}: key {key!r} = {value!r} is out of range")
+
+
+def _check_nested(man: Mapping[str, Any], mpath: Path) -> None:
+    """Validate the manifest below the top level: encoder, files, parts, index, origin.
+
+    Every key a reader looks up is checked here, so a hand-edited or truncated manifest is
+    one :class:`DatabaseError` naming the key, never a ``KeyError`` later; file names must
+    be lc2's own (no path can point outside the database directory).
+    """
+    _fields(mpath, "encoder", man["encoder"], _ENCODER_KEYS)
+    for key in ("dim", "modality"):
+        if man["encoder"][key] != man[key]:
+            raise DatabaseError(f"{mpath}: encoder {key} {man['encoder'][key]!r} is not the "
+                                f"database's {key} {man[key]!r}")
+    for fname, entry in man["files"].items():
+        if not _OWNED.match(fname):
+            raise DatabaseError(f"{mpath}: files: {fname!r} is not an lc2 database file name")
+        npy = fname.endswith(".npy")
+        _fields(mpath, f"files[{fname!r}]", entry, _NPY_KEYS if npy else _FILE_KEYS)
+        if npy and not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0
+                           for v in entry["shape"]):
+            raise DatabaseError(f"{mpath}: files[{fname!r}]: shape {entry['shape']!r} is not "
+                                f"a list of sizes")
+    for k, part in enumerate(man["parts"]):
+        _fields(mpath, f"parts[{k}]", part, _PART_KEYS)
+        for kind, fname in part["files"].items():
+            if fname not in man["files"]:
+                raise DatabaseError(f"{mpath}: parts[{k}] ({part['name']!r}): {kind} file "
+                                    f"{fname!r} has no entry in files")
+    index = man.get("index")
+    if index is not None:
+        _fields(mpath, "index", index, _INDEX_KEYS)
+        param = _INDEX_PARAM.get(index["kind"])
+        if param is None:
+            raise DatabaseError(f"{mpath}: index: kind {index['kind']!r} is not one of "
+                                f"{', '.join(_INDEX_PARAM)}")
+        if index["file"] not in man["files"]:
+            raise DatabaseError(f"{mpath}: index: file {index['file']!r} has no entry in files")
+        _fields(mpath, "index.params", index["params"], {param: int})
+    origin = man.get("geodetic_origin")
+    if origin is not None:
+        _fields(mpath, "geodetic_origin", origin, dict.fromkeys(("lat", "lon", "alt"), _NUMBER))
 
 
 def _check_encoder(man: Mapping[str, Any], path: Path, expected: EncoderInfo) -> None:
@@ -370,11 +440,14 @@ class Database:
         ann: the deserialised faiss index when the database has one, else ``None``.
         structure: (N, P, 2) float16 structure points for registration (NaN = padding)
             when every part has them, else ``None``.
+        index_problem: why the stored ANN index was not used (it failed the check against
+            the descriptors on load; search is then exact), else ``None``.
     """
 
     def __init__(self, path: Path, manifest: dict[str, Any], descriptors: np.ndarray,
                  geotags: np.ndarray, names_raw: np.ndarray, ann: Any | None,
-                 structure: np.ndarray | None = None) -> None:
+                 structure: np.ndarray | None = None, index_problem: str | None = None
+                 ) -> None:
         self.path = path
         self.manifest = manifest
         self.descriptors = descriptors
@@ -382,6 +455,7 @@ class Database:
         self.names_raw = names_raw
         self.ann = ann
         self.structure = structure
+        self.index_problem = index_problem
         self._tree: Any = None
 
     def __len__(self) -> int:
@@ -539,19 +613,59 @@ def load_database(path: str | Path, *, encoder: Any | None = None,
     if encoder is not None:
         _check_encoder(man, path, EncoderInfo.of(encoder, man["modality"]))
     desc, geo, names, structure = _load_parts(path, man, verify)
-    ann = None
+    ann, index_problem = None, None
     if man.get("index"):
         from lc2_core.database.search import read_index_file
 
         fname = man["index"]["file"]
-        if fname not in man["files"]:
-            raise IntegrityError(f"{path}: index file {fname} has no checksum entry")
         _check_file(path / fname, man["files"][fname], verify)
         ann = read_index_file(path / fname, man["index"]["params"])
         if ann.ntotal != man["count"] or ann.d != man["dim"]:
             raise IntegrityError(f"{path}: index holds {ann.ntotal} x {ann.d}, database is "
                                  f"{man['count']} x {man['dim']}")
-    return Database(path, man, desc, geo, names, ann, structure)
+        index_problem = _index_mismatch(ann, desc)
+        if index_problem is not None:
+            log.warning("%s: the stored %s index does not match the descriptors (%s); "
+                        "searching exactly instead. Rebuild it: lc2 db index %s --kind %s",
+                        path, man["index"]["kind"], index_problem, path, man["index"]["kind"])
+            ann = None
+    return Database(path, man, desc, geo, names, ann, structure, index_problem)
+
+
+#: stored descriptors queried against a loaded ANN index to check it (evenly spaced).
+INDEX_CHECK_SAMPLES = 64
+_INDEX_CHECK_K = 8
+_SCORE_TOL = 1e-3
+
+
+def _index_mismatch(ann: Any, descriptors: np.ndarray) -> str | None:
+    """Why the ANN index does not index ``descriptors``, or ``None`` when it does.
+
+    The sha256 in the manifest only proves the file is the one the manifest names, not
+    that it was built from these descriptors (a crafted or mixed-up index has a correct
+    checksum when the manifest is rewritten with it). So a deterministic sample of stored
+    descriptors is searched: every id returned must score (its stored descriptor . query)
+    what the index says, and nearly every query must find itself (score 1).
+    """
+    n = descriptors.shape[0]
+    rows = np.unique(np.linspace(0, n - 1, min(n, INDEX_CHECK_SAMPLES)).astype(np.int64))
+    queries = np.ascontiguousarray(descriptors[rows])
+    scores, ids = ann.search(queries, min(_INDEX_CHECK_K, n))
+    scores, ids = np.asarray(scores, dtype=np.float64), np.asarray(ids, dtype=np.int64)
+    valid = (ids >= 0) & (ids < n)
+    if not valid[:, 0].all():
+        return "it returns no entry for stored descriptors"
+    true = np.einsum("qd,qkd->qk", queries.astype(np.float64),
+                     descriptors[np.where(valid, ids, 0)].astype(np.float64))
+    wrong = valid & (np.abs(true - scores) > _SCORE_TOL)
+    if wrong.any():
+        q, k = np.argwhere(wrong)[0]
+        return (f"entry {int(ids[q, k])} scores {scores[q, k]:.4f} in the index but "
+                f"{true[q, k]:.4f} by its stored descriptor")
+    found = (scores[:, 0] >= 1.0 - _SCORE_TOL).mean()
+    if found < 0.9:
+        return f"only {found:.0%} of {rows.size} stored descriptors retrieve themselves"
+    return None
 
 
 # ------------------------------------------------------------------------------- writing
@@ -568,7 +682,9 @@ def _staging(path: Path, fresh: bool) -> Iterator[tuple[Path, list[str]]]:
     written: list[str] = []
     if fresh:
         path.parent.mkdir(parents=True, exist_ok=True)
-        stage = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+        clean_stale_staging(path.parent)  # what a killed build left
+        stage = Path(tempfile.mkdtemp(prefix=staging_prefix(path.name), suffix=".tmp",
+                                      dir=path.parent))
         try:
             yield stage, written
             _fsync_dir(stage)
@@ -740,8 +856,13 @@ def _append_locked(path: Path, part: PartData, encoder: EncoderInfo) -> None:
         if man.get("index"):
             old = man["index"]
             del man["files"][old["file"]]
-            man["index"], entry, _ = _write_ann(stage, written, part.descriptors,
-                                                old["params"], base=db.ann)
+            if db.ann is not None:  # extend it with the new vectors
+                man["index"], entry, _ = _write_ann(stage, written, part.descriptors,
+                                                    old["params"], base=db.ann)
+            else:  # it failed the check on load: rebuild it from every descriptor
+                man["index"], entry, _ = _write_ann(
+                    stage, written, np.concatenate([db.descriptors, part.descriptors]),
+                    {**old["params"], "kind": old["kind"]})
             man["files"].update(entry)
         _commit(path, stage, man, False)
 
@@ -795,11 +916,12 @@ def verify_database(path: str | Path) -> VerifyReport:
     if db.origin is not None and not np.isfinite(db.latlonalt[:, :2]).all():
         problems.append("some entries have a non-finite lat, lon although the database "
                         "has a geodetic origin")
+    if db.index_problem is not None:
+        problems.append(f"the {db.index_kind} index does not match the descriptors "
+                        f"({db.index_problem}); rebuild it with lc2 db index")
     names = [p["name"] for p in man["parts"]]
     if len(set(names)) != len(names):
         problems.append(f"duplicate part names: {names}")
-    if man["encoder"].get("dim") != man["dim"]:
-        problems.append(f"encoder dimension {man['encoder'].get('dim')} != dim {man['dim']}")
     referenced = set(man["files"]) | {"manifest.json", _LOCK}
     for f in sorted(path.iterdir()):
         if f.name not in referenced:

@@ -216,7 +216,7 @@ class OnlinePoseGraph:
         """Keep the first ``n`` (>= 1) keyframes and their loops: the odometry clock was
         re-anchored before the others (:class:`lc2_core.pipeline.PoseGraphStage`)."""
         estimate = self.poses()[:n]
-        self._stamps, self._odom = self._stamps[:n], self._odom[:n]
+        self._stamps, self._odom, self._path = self._stamps[:n], self._odom[:n], self._path[:n]
         self._loops = [r for r in self._loops if r.keyframe < n]
         self._edges, self._recheck_cursor, self._reject_streak = {}, 0, 0
         self._restart(estimate)

@@ -4,6 +4,7 @@ identity, search and the radius prior, on descriptors with known geometry."""
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -330,3 +331,147 @@ def test_search_refuses_descriptors_that_are_not_unit_vectors(tmp_path: Path) ->
     res = search(db, true * np.float32(1.0005), 3)
     assert res.indices[0, 0] == 7 and res.distances[0, 0] < 1e-3
     assert (res.distances[0, 1:] > 0.5).all()
+
+
+def _mutations(man: dict, path: tuple = ()) -> list[tuple[tuple, str]]:
+    """Every (key path, how) that deletes a nested key or replaces it by a string / None."""
+    out = []
+    items = man.items() if isinstance(man, dict) else enumerate(man)
+    for key, value in items:
+        here = (*path, key)
+        if path:  # the top-level keys are checked by test_db_refuses_non_database_...
+            out += [(here, how) for how in ("delete", "string", "null")]
+        if isinstance(value, dict | list) and not (path and path[-1] == "shape"):
+            out += _mutations(value, here)
+    return out
+
+
+def _apply(man: dict, where: tuple, how: str) -> dict:
+    man = json.loads(json.dumps(man))
+    obj = man
+    for key in where[:-1]:
+        obj = obj[key]
+    if how == "delete":
+        del obj[where[-1]]
+    else:
+        obj[where[-1]] = "north" if how == "string" else None
+    return man
+
+
+def test_db_every_mangled_manifest_key_is_a_database_error(tmp_path: Path) -> None:
+    """Each nested manifest key deleted, or made a string or null (``db info`` met
+    ``KeyError: 'name'``, ``db verify`` ``KeyError: 'sha256'``): loading either works or
+    raises DatabaseError naming the key, and verify reports it without raising."""
+    db = create_database(tmp_path / "db", _part("a", 60, 0), ENC, ORIGIN,
+                         index={"kind": "hnsw", "hnsw_m": 8})
+    mpath = db.path / "manifest.json"
+    good = json.loads(mpath.read_text())
+    cases = _mutations(good)
+    assert len(cases) > 60
+    refused = 0
+    for where, how in cases:
+        mpath.write_text(json.dumps(_apply(good, where, how)))
+        report = verify_database(db.path)
+        try:
+            got = load_database(db.path, encoder=ENC)
+        except DatabaseError as exc:
+            refused += 1
+            if isinstance(exc, EncoderMismatchError):  # verify has no encoder to compare
+                continue
+            assert not report.ok and str(exc) in report.problems[0]
+            continue
+        assert report.ok, (where, how, report.problems)
+        assert len(got) == 60 and got.encoder.weights_sha256 == ENC.weights_sha256
+        assert got.origin in (ORIGIN, None) and got.index_kind in ("hnsw", "flat")
+        assert search(got, got.descriptors[:2], 1).indices[:, 0].tolist() == [0, 1]
+    assert refused > 50
+    for where, how, message in [
+        (("encoder", "name"), "delete", r"encoder: key 'name' missing"),
+        (("index", "file"), "delete", r"index: key 'file' missing"),
+        (("geodetic_origin", "lat"), "string", r"geodetic_origin: key 'lat' missing or not "
+                                               r"a number \(got 'north'\)"),
+    ]:
+        mpath.write_text(json.dumps(_apply(good, where, how)))
+        with pytest.raises(DatabaseError, match=message):
+            load_database(db.path)
+    fname = next(iter(good["files"]))
+    mpath.write_text(json.dumps(_apply(good, ("files", fname, "sha256"), "delete")))
+    with pytest.raises(DatabaseError, match=rf"files\['{fname}'\]: key 'sha256' missing"):
+        load_database(db.path)
+    escape = json.loads(json.dumps(good))
+    escape["files"]["../../etc/passwd"] = escape["files"].pop(fname)
+    mpath.write_text(json.dumps(escape))
+    with pytest.raises(DatabaseError, match="not an lc2 database file name"):
+        load_database(db.path)
+
+
+def test_db_kill_9_during_a_fresh_build_is_cleaned_by_the_next(tmp_path: Path) -> None:
+    """A build killed with -9 leaves its staging folder beside the database; the next
+    build there removes it (once its writer is gone and it is past the grace period)."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    from lc2_core.io import STALE_GRACE_S
+
+    root = Path(__file__).resolve().parents[3]
+    code = textwrap.dedent(f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from test_db_store import ENC, ORIGIN, _part
+        from lc2_core.database import create_database, store
+        real = store._write_npy
+        def dying(directory, fname, array):
+            entry = real(directory, fname, array)
+            os.kill(os.getpid(), signal.SIGKILL)  # after the first file is written
+        store._write_npy = dying
+        create_database({str(tmp_path / "db")!r}, _part("a", 5, 0), ENC, ORIGIN)
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], cwd=root, check=False,
+                          env={**os.environ, "PYTHONPATH": str(root)})
+    assert proc.returncode == -9
+    (stage,) = list(tmp_path.iterdir())
+    assert stage.name.startswith(".db.") and stage.name.endswith(".tmp") and stage.is_dir()
+    old = time.time() - STALE_GRACE_S - 5
+    os.utime(stage, (old, old))
+    create_database(tmp_path / "db", _part("a", 5, 0), ENC, ORIGIN)
+    assert [p.name for p in tmp_path.iterdir()] == ["db"]
+    assert verify_database(tmp_path / "db").ok
+
+
+@pytest.mark.parametrize("kind", ["hnsw", "ivf"])
+def test_db_crafted_index_with_a_correct_checksum_is_not_used(tmp_path: Path, kind: str,
+                                                              caplog) -> None:
+    """An index file swapped for one over other vectors, its sha256 written into the
+    manifest: it loaded and returned wrong matches. Now the load-time cross-check against
+    the stored descriptors refuses it (exact search, a warning, verify INVALID) and the
+    next append rebuilds it from the descriptors."""
+    import hashlib
+
+    from lc2_core.database.search import build_index, serialize_index
+
+    part = _part("a", 200, 0)
+    db = create_database(tmp_path / "db", part, ENC, ORIGIN, index={"kind": kind})
+    assert db.index_problem is None and db.ann is not None
+    good = search(db, part.descriptors, 1).indices[:, 0]
+    assert (good == np.arange(200)).mean() >= 0.99
+    forged, _ = build_index(part.descriptors[::-1].copy(), db.manifest["index"]["params"])
+    blob = serialize_index(forged)
+    mpath = db.path / "manifest.json"
+    man = json.loads(mpath.read_text())
+    (db.path / man["index"]["file"]).write_bytes(blob)
+    man["files"][man["index"]["file"]].update(sha256=hashlib.sha256(blob).hexdigest(),
+                                              bytes=len(blob))
+    mpath.write_text(json.dumps(man))
+    with caplog.at_level("WARNING", logger="lc2_core.database.store"):
+        got = load_database(db.path, encoder=ENC)
+    assert got.ann is None and "scores" in got.index_problem
+    assert "does not match the descriptors" in caplog.text and "lc2 db index" in caplog.text
+    np.testing.assert_array_equal(search(got, part.descriptors, 1).indices[:, 0],
+                                  np.arange(200))  # exact: every entry finds itself
+    report = verify_database(db.path)
+    assert not report.ok and "index does not match the descriptors" in report.problems[0]
+    grown = append_database(db.path, _part("b", 50, 1, x0=1000.0), ENC)
+    assert grown.index_problem is None and grown.ann is not None and grown.ann.ntotal == 250
+    assert verify_database(db.path).ok
