@@ -96,6 +96,8 @@
       consistency_min_extent_m: 20.0  # Consistency gate: the agreeing loops' keyframes must spread this far across their main direction (the robot turned), metres. [>= 0.0]
       consistency_min_turn_deg: 30.0  # Consistency gate: the agreeing loops' keyframes' odometry headings must span this (the robot turned), degrees. [>= 0.0, <= 180.0]
       consistency_ambiguity: 0.25  # Consistency gate: a window whose left-out loops make a second fit with this fraction of the best fit's loops is ambiguous (all refused). [> 0.0, <= 1.0]
+      lost_after_loops: 10  # Localization state: lost once this many judged loops in a row (after the last accepted one) disagree with the solution. [>= 1, <= 100000]
+      max_loops_per_keyframe: 20  # Loop candidates kept per keyframe; more are dropped (counted loops_per_keyframe): a flood cannot grow the graph without bound. [>= 1, <= 100000]
       online_check_every: 10  # Online: rerun the rejection every this many keyframes (and whenever loops are pending). [>= 1]
       online_min_loops: 5  # Online: loops held before the first (bootstrap) solve; twice this many rejected in a row trigger a batch re-solve. [>= 1]
       online_min_span_m: 100.0  # Online: the bootstrap also waits until the held loops' keyframes span this far (odometry): the heading is unobservable from loops a few metres apart, and a bootstrap on clustered loops sent the corrected odometry metres off; 0 = off. [>= 0.0]
@@ -115,6 +117,7 @@
       odom_qos_depth: 1000  # History depth of the odom subscriptions. Odometry is small and frequent (50-100 Hz on robots) and every sample counts (keyframes, corrected odometry): with qos_depth a solve that holds the node for a second loses samples. [>= 1, <= 100000]
       max_points: 2000000  # Clouds with more points are dropped before decoding. [>= 1]
       pending_scans: 20  # Scans held while waiting for the odometry at their stamp. [>= 1, <= 1000]
+      max_candidates_per_message: 100  # A loop-candidate message with more rows is dropped whole (too_many_candidates); retrieval sends retrieval.top_k rows per query. [>= 1, <= 1000000]
       pending_candidates: 20  # Loop-candidate messages held while waiting for the odometry at their stamp. [>= 1, <= 10000]
       graph_path: ''  # Pose-graph file: reloaded at start when it exists, written by the lc2/save_graph service and at shutdown; '' = no persistence.
       path_period_s: 1.0  # lc2/path (all corrected keyframes) is published after every loop update and this often while keyframes are added. [> 0.0]

@@ -284,6 +284,12 @@ class PoseGraphConfig:
                                       "make a second fit with this fraction of the best "
                                       "fit's loops is ambiguous (all refused).",
                                       gt=0.0, le=1.0)
+    lost_after_loops: int = _p(10, "Localization state: lost once this many judged loops in "
+                               "a row (after the last accepted one) disagree with the "
+                               "solution.", ge=1, le=100000)
+    max_loops_per_keyframe: int = _p(20, "Loop candidates kept per keyframe; more are dropped "
+                                     "(counted loops_per_keyframe): a flood cannot grow "
+                                     "the graph without bound.", ge=1, le=100000)
     online_check_every: int = _p(10, "Online: rerun the rejection every this many keyframes "
                                  "(and whenever loops are pending).", ge=1)
     online_min_loops: int = _p(5, "Online: loops held before the first (bootstrap) solve; "
@@ -325,6 +331,10 @@ class NodesConfig:
                          ge=1)
     pending_scans: int = _p(20, "Scans held while waiting for the odometry at their stamp.",
                             ge=1, le=1000)
+    max_candidates_per_message: int = _p(100, "A loop-candidate message with more rows is "
+                                         "dropped whole (too_many_candidates); retrieval "
+                                         "sends retrieval.top_k rows per query.",
+                                         ge=1, le=1000000)
     pending_candidates: int = _p(20, "Loop-candidate messages held while waiting for the "
                                  "odometry at their stamp.", ge=1, le=10000)
     graph_path: str = _p("", "Pose-graph file: reloaded at start when it exists, written by the "

@@ -12,6 +12,7 @@ __all__ = [
     "ConfigError",
     "DatasetError",
     "Lc2Error",
+    "LoopLimitError",
     "MessageError",
     "OfflineError",
     "ProjectionError",
@@ -52,6 +53,18 @@ class StampError(Lc2Error, ValueError):
     Attributes:
         reason: short machine-readable kind (``stamp_backwards``, ``stamp_jump``,
             ``odom_jump``, ``no_keyframe``), used by the nodes to count drops by reason.
+    """
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+class LoopLimitError(Lc2Error, ValueError):
+    """More loop candidates than a bound allows (a flood); the excess is dropped.
+
+    Attributes:
+        reason: ``too_many_candidates`` (rows of one message) or ``loops_per_keyframe``.
     """
 
     def __init__(self, reason: str, message: str) -> None:

@@ -71,7 +71,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from lc2_core.config import Config
-from lc2_core.errors import ProjectionError, SparseQueryError, StampError
+from lc2_core.errors import LoopLimitError, ProjectionError, SparseQueryError, StampError
 from lc2_core.keyframes import Keyframe, KeyframeSelector, OdometryGate, StampedPose
 from lc2_core.projection import project, unproject
 from lc2_core.sensors import lidar_from_config
@@ -498,7 +498,8 @@ class OdomResult:
         map_to_odom: (4, 4) the correction in use.
         keyframe: graph index of the keyframe this sample became, or -1.
         loops: held loop-candidate messages this sample let through.
-        failed: held messages that turned out to have no keyframe (reason ``no_keyframe``).
+        failed: held messages that turned out to have no keyframe (reason ``no_keyframe``)
+            or too many loops for theirs (``loops_per_keyframe``).
         notice: a warning for the log when this sample re-anchored the odometry clock
             (what the graph dropped with it), else empty.
     """
@@ -508,7 +509,7 @@ class OdomResult:
     map_to_odom: np.ndarray
     keyframe: int
     loops: list[LoopResult]
-    failed: list[StampError]
+    failed: list[StampError | LoopLimitError]
     notice: str = ""
 
 
@@ -555,7 +556,7 @@ class PoseGraphStage:
             StampError: out-of-order or jumping odometry (the sample is ignored).
         """
         sample = self.gate.accept(StampedPose(int(stamp_ns), np.asarray(pose, np.float64)))
-        failed: list[StampError] = []
+        failed: list[StampError | LoopLimitError] = []
         jump = self.gate.reanchored
         notice = "" if jump is None else jump.describe()
         if jump is not None and jump.backwards:
@@ -570,12 +571,12 @@ class PoseGraphStage:
             stamp, cands = self._pending.popleft()
             try:
                 loops.append(self._loops(stamp, cands))
-            except StampError as exc:
+            except (StampError, LoopLimitError) as exc:
                 failed.append(exc)
         return OdomResult(sample.stamp_ns, self._map_to_odom @ sample.pose, self._map_to_odom,
                           index, loops, failed, notice)
 
-    def _rewind(self, sample: StampedPose, failed: list[StampError]) -> str:
+    def _rewind(self, sample: StampedPose, failed: list[StampError | LoopLimitError]) -> str:
         """The odometry clock went back to ``sample`` (a replay restarted, a clock set back,
         a resumed graph saved with a future stamp): keyframe stamps must increase, so the
         graph keeps only its keyframes before ``sample`` (and their loops; a new graph when
@@ -608,7 +609,15 @@ class PoseGraphStage:
         Raises:
             StampError: ``no_keyframe`` - its stamp matches no keyframe (nothing changes);
                 ``candidates_overflow`` - too many held messages (the oldest is dropped).
+            LoopLimitError: ``too_many_candidates`` - more rows than
+                ``nodes.max_candidates_per_message`` (the message is dropped whole);
+                ``loops_per_keyframe`` - its keyframe holds ``max_loops_per_keyframe``.
         """
+        limit = max(self._cfg.nodes.max_candidates_per_message, self._cfg.retrieval.top_k)
+        if len(candidates) > limit:
+            raise LoopLimitError("too_many_candidates", f"a loop-candidate message of "
+                                 f"{len(candidates)} rows (nodes.max_candidates_per_message "
+                                 f"{limit}); dropped")
         last = self.gate.last
         if last is None or stamp_ns > last.stamp_ns + self._tol_ns:
             self._pending.append((int(stamp_ns), list(candidates)))

@@ -99,6 +99,7 @@ class NodeDiagnostics:
         self._prev_out: Counter[str] = Counter()
         self._drops: Counter[str] = Counter()
         self._events: Counter[str] = Counter()
+        self._values: dict[str, str] = {}
         self._prev_drops = 0
         self._latency: deque[float] = deque(maxlen=200)
         self._last_error = ""
@@ -117,6 +118,11 @@ class NodeDiagnostics:
         """Count ``count`` output messages on ``topic``."""
         with self._lock:
             self._outputs[topic] += count
+
+    def set_value(self, key: str, value: str) -> None:
+        """A named value reported with every status (e.g. the localization state)."""
+        with self._lock:
+            self._values[key] = value
 
     def event(self, key: str) -> None:
         """Count an outcome that is not a drop (e.g. ``registration.ok``)."""
@@ -194,6 +200,8 @@ class NodeDiagnostics:
             self._prev_drops = total_drops
         values += [(f"drop.{reason}", str(n)) for reason, n in sorted(snap["drops"].items())]
         values += [(f"event.{key}", str(n)) for key, n in sorted(snap["events"].items())]
+        with self._lock:
+            values += sorted(self._values.items())
         lat = snap["latency_ms"]
         if lat["n"]:
             values += [(f"latency_ms.{k}", f"{lat[k]:.2f}") for k in ("p50", "p95", "max")]

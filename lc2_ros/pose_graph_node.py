@@ -9,7 +9,14 @@ retrieval node's PointCloud2 table). Publishes, all in ``nodes.map_frame``:
   update: the latest keyframe's corrected pose with its marginal covariance from the graph
   (ROS order x y z roll pitch yaw, parent-frame axes);
 * ``lc2/map_to_odom`` geometry_msgs/TransformStamped (``map -> odom``) with every odometry
-  message (its stamp), and on ``/tf`` when tf2_ros is importable and ``nodes.publish_tf``;
+  message (its stamp) once the robot is localized (state ``localized`` or ``lost``: the
+  last correction holds), and on ``/tf`` when tf2_ros is importable and
+  ``nodes.publish_tf``; before that no ``map -> odom`` is claimed;
+* ``lc2/localization_state`` std_msgs/String (transient local: a late subscriber gets the
+  current one), on every change: ``not_localized``, ``localizing``, ``localized``, ``lost``
+  (:class:`lc2_core.posegraph.online.LocalizationState`); also in ``/diagnostics`` as
+  ``localization_state``. ``lc2/odom_corrected`` is published in every state, with the
+  graph's covariance (before localization that of the weak anchor, 1000 m);
 * ``lc2/path`` nav_msgs/Path of the corrected keyframes: after every loop update, and
   every ``nodes.path_period_s`` when keyframes were added (a path of thousands of poses is
   not re-sent per keyframe);
@@ -38,13 +45,16 @@ from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import Point, PoseStamped, PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from lc2_core.errors import Lc2Error, MessageError
 from lc2_core.pipeline import LoopResult, PoseGraphStage
 from lc2_core.posegraph.candidates import LoopCandidate
+from lc2_core.posegraph.online import LocalizationState
 from lc2_ros.common import InputDropped, Lc2Node, odom_qos, run_node, stream_qos
 from lc2_ros.conversions import (
     cloud_to_array,
@@ -116,6 +126,11 @@ class PoseGraphNode(Lc2Node):
         self.pub_path = self.create_publisher(PathMsg, "lc2/path", qos)
         self.pub_tf = self.create_publisher(TransformStamped, "lc2/map_to_odom", qos)
         self.pub_loops = self.create_publisher(MarkerArray, "lc2/loops", qos)
+        self.pub_state = self.create_publisher(String, "lc2/localization_state", QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self._state = ""
+        self._publish_state()
         self.tf = _tf_broadcaster(self) if nodes.publish_tf else None
         self.create_service(Trigger, "lc2/save_graph", self._on_save)
         self.subscribe(Odometry, "odom", self._on_odom, odom_qos(nodes), "bad_odometry")
@@ -154,12 +169,14 @@ class PoseGraphNode(Lc2Node):
         out.twist = msg.twist
         self.pub_odom.publish(out)
         self.diag.published("lc2/odom_corrected")
-        tf = matrix_to_transform(res.map_to_odom, make_header(msg.header.stamp, map_frame),
-                                 self.cfg.nodes.odom_frame)
-        self.pub_tf.publish(tf)
-        self.diag.published("lc2/map_to_odom")
-        if self.tf is not None:
-            self.tf.sendTransform(tf)
+        self._publish_state()
+        if self._state in (LocalizationState.LOCALIZED, LocalizationState.LOST):
+            tf = matrix_to_transform(res.map_to_odom, make_header(msg.header.stamp, map_frame),
+                                     self.cfg.nodes.odom_frame)
+            self.pub_tf.publish(tf)
+            self.diag.published("lc2/map_to_odom")
+            if self.tf is not None:
+                self.tf.sendTransform(tf)
         for exc in res.failed:
             self.diag.dropped(exc.reason, str(exc))
         if res.notice:
@@ -173,6 +190,18 @@ class PoseGraphNode(Lc2Node):
         if res is not None:
             self._graph_changed(True)
             self._publish_loops(res)
+        self._publish_state()
+
+    def _publish_state(self) -> None:
+        """Publish the localization state when it changed (and log the change)."""
+        state = self.stage.graph.state
+        if state == self._state:
+            return
+        self.get_logger().info(f"localization state: {self._state or 'start'} -> {state}")
+        self._state = state
+        self.pub_state.publish(String(data=str(state)))
+        self.diag.set_value("localization_state", str(state))
+        self.diag.event(f"state.{state}")
 
     # ------------------------------------------------------------------ outputs
 

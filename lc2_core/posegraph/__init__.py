@@ -36,13 +36,14 @@ from lc2_core.posegraph.graph import (
     gate_candidates,
     solve,
 )
-from lc2_core.posegraph.online import LoopRecord, OnlinePoseGraph
+from lc2_core.posegraph.online import LocalizationState, LoopRecord, OnlinePoseGraph
 
 __all__ = [
     "METHODS",
     "CandidateFileError",
     "GeotagLoop",
     "GraphStateError",
+    "LocalizationState",
     "LoopCandidate",
     "LoopDecision",
     "LoopEdge",

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from lc2_core.errors import Lc2Error
+from lc2_core.errors import Lc2Error, LoopLimitError
 
 __all__ = [
     "CandidateFileError",
     "GraphStateError",
+    "LoopLimitError",
     "PoseGraphError",
     "UnknownKeyframeError",
 ]
@@ -37,3 +38,4 @@ class CandidateFileError(PoseGraphError):
 
 class GraphStateError(PoseGraphError):
     """A saved graph state is missing, corrupt or of another format version."""
+

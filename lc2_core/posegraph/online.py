@@ -42,6 +42,7 @@ import json
 import logging
 import math
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 
 import gtsam
@@ -52,7 +53,12 @@ from lc2_core.geometry import se3_inverse
 from lc2_core.io import atomic_open
 from lc2_core.posegraph.candidates import LoopCandidate
 from lc2_core.posegraph.consistency import odometry_consistency
-from lc2_core.posegraph.errors import GraphStateError, PoseGraphError, UnknownKeyframeError
+from lc2_core.posegraph.errors import (
+    GraphStateError,
+    LoopLimitError,
+    PoseGraphError,
+    UnknownKeyframeError,
+)
 from lc2_core.posegraph.graph import (
     GeotagLoop,
     LoopDecision,
@@ -69,7 +75,7 @@ from lc2_core.posegraph.graph import (
     studentized_d2,
 )
 
-__all__ = ["SPAN_WAIVER", "STATE_FORMAT", "LoopRecord", "OnlinePoseGraph"]
+__all__ = ["SPAN_WAIVER", "STATE_FORMAT", "LocalizationState", "LoopRecord", "OnlinePoseGraph"]
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +88,15 @@ _STATE_VERSION = 1
 _PENDING, _ACCEPTED, _REJECTED = 0, 1, 2
 #: A rejected loop is re-admitted only well inside the threshold (hysteresis: no flapping).
 _READMIT = 0.5
+
+
+class LocalizationState(StrEnum):
+    """How far the robot is localized in the map (see :attr:`OnlinePoseGraph.state`)."""
+
+    NOT_LOCALIZED = "not_localized"  #: no loop candidate has reached the graph
+    LOCALIZING = "localizing"  #: candidates arrive, none accepted yet (the map is unknown)
+    LOCALIZED = "localized"  #: accepted loops hold the graph, and new loops agree with it
+    LOST = "lost"  #: localized before, but the latest loops all disagree with the solution
 
 
 def _path_length(odom: list[np.ndarray]) -> list[float]:
@@ -131,6 +146,7 @@ class OnlinePoseGraph:
         self._odom: list[np.ndarray] = []
         self._path: list[float] = []  # horizontal odometry path length at each keyframe
         self._loops: list[LoopRecord] = []
+        self._per_keyframe: dict[int, int] = {}  # loop candidates per keyframe (flood bound)
         self._geotags: set[int] = set()
         self._anchor = np.eye(4)
         self._bootstrapped = False
@@ -157,6 +173,23 @@ class OnlinePoseGraph:
     def bootstrapped(self) -> bool:
         """True once the graph holds accepted loops (or was resumed with them)."""
         return self._bootstrapped
+
+    @property
+    def state(self) -> LocalizationState:
+        """The localization state: ``not_localized`` before any loop candidate passes the
+        pre-graph gates, ``localizing`` until a loop is accepted, then ``localized`` - or
+        ``lost`` once the ``pose_graph.lost_after_loops`` latest judged loops (after the last
+        accepted one) all disagree with the solution; an accepted loop recovers it."""
+        judged = 0
+        for rec in reversed(self._loops):
+            if rec.status == _ACCEPTED:
+                return (LocalizationState.LOST if judged >= self.cfg.lost_after_loops
+                        else LocalizationState.LOCALIZED)
+            if rec.status == _REJECTED and _retestable(rec.decision.reason):
+                judged += 1
+        if any(r.status != _REJECTED or _retestable(r.decision.reason) for r in self._loops):
+            return LocalizationState.LOCALIZING
+        return LocalizationState.NOT_LOCALIZED
 
     @property
     def loops(self) -> list[LoopRecord]:
@@ -218,6 +251,7 @@ class OnlinePoseGraph:
         estimate = self.poses()[:n]
         self._stamps, self._odom, self._path = self._stamps[:n], self._odom[:n], self._path[:n]
         self._loops = [r for r in self._loops if r.keyframe < n]
+        self._per_keyframe = {k: c for k, c in self._per_keyframe.items() if k < n}
         self._edges, self._recheck_cursor, self._reject_streak = {}, 0, 0
         self._restart(estimate)
 
@@ -252,8 +286,15 @@ class OnlinePoseGraph:
 
         Raises:
             UnknownKeyframeError: its stamp matches no keyframe (nothing is changed).
+            LoopLimitError: its keyframe already holds ``max_loops_per_keyframe`` loops
+                (a flood; nothing is changed).
         """
         k = self.keyframe_of(candidate.query_stamp)
+        if self._per_keyframe.get(k, 0) >= self.cfg.max_loops_per_keyframe:
+            raise LoopLimitError("loops_per_keyframe", f"keyframe {k} already has "
+                                 f"{self.cfg.max_loops_per_keyframe} loop candidates "
+                                 "(pose_graph.max_loops_per_keyframe); dropped")
+        self._per_keyframe[k] = self._per_keyframe.get(k, 0) + 1
         reason = gate_candidates([candidate], self.cfg)[0]
         if reason is not None:
             rec = LoopRecord(candidate, k, _REJECTED, LoopDecision(False, reason))
@@ -600,6 +641,8 @@ class OnlinePoseGraph:
                                               int(data["loop_status"][i]), LoopDecision(**d)))
             if len(self._odom) != n or estimate.shape != (n, 4, 4):
                 raise GraphStateError(f"{path}: arrays disagree in length")
+            for r in self._loops:
+                self._per_keyframe[r.keyframe] = self._per_keyframe.get(r.keyframe, 0) + 1
         except (KeyError, IndexError, TypeError, PoseGraphError) as exc:
             if isinstance(exc, GraphStateError):
                 raise

@@ -107,8 +107,11 @@ def test_replay_restart_is_reanchored_alike_in_both_stages() -> None:
 
 def test_resume_from_a_graph_saved_with_a_future_stamp(tmp_path: Path) -> None:
     # a graph saved by an older version: its last keyframe took a stamp a day ahead; 25
-    # geotag loops (3 m off the odometry) bootstrap it, so it holds accepted loops
+    # geotag loops (3 m off the odometry) bootstrap it, so it holds accepted loops (along
+    # one straight street, which the odometry-consistency gate would hold back: off here)
     cfg = _cfg()
+    cfg = dataclasses.replace(cfg, pose_graph=dataclasses.replace(cfg.pose_graph,
+                                                                   consistency_gate=False))
     legacy = OnlinePoseGraph(cfg.pose_graph, cfg.keyframe.stamp_tolerance_s)
     for i in range(25):
         legacy.add_keyframe((T0 + i * S // 10) * 1e-9, yaw_matrix(0.0, (float(i), 0.0, 0.0)))

@@ -84,8 +84,8 @@ def test_cli_writes_the_stated_files(town: dict, capsys: pytest.CaptureFixture) 
     assert len(loops) == counts["loops"] == len(cands)
     accepted = [r for r in loops if r["status"] == "accepted"]
     assert len(accepted) == counts["accepted"] > 3
-    assert {r["reason"] for r in loops if r["status"] == "rejected"} <= {"rank",
-                                                                        "low_information"}
+    assert {r["reason"] for r in loops if r["status"] == "rejected"} <= {
+        "rank", "low_information", "odometry_inconsistent", "odometry_ambiguous"}
     assert all(int(r["rank"]) == 0 for r in accepted)  # pose_graph.loop_top_k = 1
     report = json.loads((out / "report.json").read_text())
     assert report["precision"] >= 0.9  # a GNSS outlier geotag may pass

@@ -88,6 +88,9 @@ def street_setup(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
                                        threads=1),
         database=dataclasses.replace(cfg.database, path=str(root / "db")),
         retrieval=dataclasses.replace(cfg.retrieval, top_k=1),
+        # one straight street: the odometry-consistency gate would hold every loop back (it
+        # needs a turn; tested in test_pg_consistency), here the plumbing is tested
+        pose_graph=dataclasses.replace(cfg.pose_graph, consistency_gate=False),
         nodes=dataclasses.replace(cfg.nodes, points_sensor_qos=False, qos_depth=50))
     params = root / "params.yaml"
     params.write_text(render_yaml(cfg))

@@ -12,8 +12,9 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
@@ -28,6 +29,9 @@ from lc2_ros.conversions import (
 )
 from lc2_ros.pose_graph_node import PoseGraphNode
 from lc2_ros.retrieval_node import CANDIDATE_DTYPE
+
+STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 S = 1_000_000_000
 T0 = 100 * S
@@ -57,8 +61,11 @@ def _table(stamp: int, rows: list[tuple[float, float, int]]) -> PointCloud2:
 
 def _start(ros: Any, **over: Any) -> PoseGraphNode:
     # the drive is 80 m long: bootstrap on loops 30 m apart (default 100 m)
+    # an 80 m gentle curve: the odometry-consistency gate would hold every loop back (it
+    # needs a turn; tested in test_pg_consistency), here the node is tested
     params = {"nodes.log_throttle_s": 60.0, "nodes.path_period_s": 0.05,
-              "pose_graph.online_min_span_m": 30.0, **over}
+              "pose_graph.online_min_span_m": 30.0, "pose_graph.consistency_gate": False,
+              **over}
     return ros.add(PoseGraphNode(context=ros.context, namespace=ros.ns,
         parameter_overrides=[
         Parameter(k, value=v) for k, v in params.items()]))
@@ -85,13 +92,18 @@ def test_loops_correct_the_drift(ros: Any) -> None:
     corrected = ros.collect(Odometry, "lc2/odom_corrected", 200)
     poses = ros.collect(PoseWithCovarianceStamped, "lc2/global_pose", 200)
     tfs = ros.collect(TransformStamped, "lc2/map_to_odom", 200)
+    states = ros.collect(String, "lc2/localization_state", STATE_QOS)
     paths = ros.collect(PathMsg, "lc2/path", 200)
     markers = ros.collect(MarkerArray, "lc2/loops", 200)
     od_pub = ros.publisher(Odometry, "odom")
     cand_pub = ros.publisher(PointCloud2, "lc2/loop_candidates")
     gt, od = _trajectories()
     _drive(ros, node, od_pub, cand_pub, gt, od)
-    assert ros.spin_until(lambda: len(corrected) == len(tfs) == len(od))
+    # map -> odom from the first odometry message after localization on
+    assert ros.spin_until(lambda: len(corrected) == len(od) and len(tfs) > 0)
+    assert ros.spin_until(lambda: len(tfs) == len(od) - (stamp_to_ns(tfs[0].header.stamp)
+                                                         - T0) // (S // 10))
+    assert [m.data for m in states] == ["not_localized", "localizing", "localized"]
     assert node.diag.snapshot()["drops"] == {}
     by_stamp = {stamp_to_ns(m.header.stamp): odometry_to_matrix(m) for m in corrected}
     assert {m.header.frame_id for m in corrected} == {"map"}

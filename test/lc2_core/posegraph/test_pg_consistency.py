@@ -166,3 +166,38 @@ def test_online_graph_decides_as_the_batch_solve(town, kind: str, ratio: float) 
     online = np.array([r.status == 1 for r in og.loops])
     assert np.sum(online != batch.accepted) <= max(2, 0.03 * len(loops))
     assert online[~truth].sum() <= 0.05 * max(1, (~truth).sum())
+
+
+def test_localization_state_on_a_scripted_stream(town) -> None:
+    """none -> true loops -> wrong loops -> true loops: not_localized, localizing (held),
+    localized, lost after ``lost_after_loops`` disagreeing loops, localized again; never
+    localized while the solution is wrong."""
+    from lc2_core.posegraph import LocalizationState, LoopCandidate, OnlinePoseGraph
+
+    gt, odom = town["gt"], town["odom"]
+    good, _ = _stream(town, "shift", 0.0)
+    good_at = {lp.keyframe: lp for lp in good}
+    rng = np.random.default_rng(5)
+    og = OnlinePoseGraph(CFG)
+    seen: list[tuple[int, LocalizationState]] = []
+    for i, pose in enumerate(odom):
+        og.add_keyframe(0.1 * i, pose)
+        if i in good_at and (i < 150 or 300 <= i < 450 or i >= 650):
+            lp = good_at[i]
+            og.add_loop(LoopCandidate(0.1 * i, i, lp.db_index, *lp.xyz))
+        elif i in good_at and 450 <= i < 650:  # wrong: a random geotag 100-300 m away
+            far = gt[i, :3, 3] + np.r_[rng.uniform(100, 300) * np.array(
+                [np.cos(a := rng.uniform(0, 2 * np.pi)), np.sin(a)]), 0.0]
+            og.add_loop(LoopCandidate(0.1 * i, i, 9999, *far))
+        seen.append((i, og.state))
+        if og.state == LocalizationState.LOCALIZED:
+            err = np.linalg.norm(og.poses()[i, :2, 3] - gt[i, :2, 3])
+            assert err < 15.0, (i, err)
+    states = [s for _, s in seen]
+    assert states[0] == LocalizationState.NOT_LOCALIZED
+    assert LocalizationState.LOCALIZING in states[:300]
+    first = next(i for i, s in seen if s == LocalizationState.LOCALIZED)
+    assert first < 450
+    lost = [i for i, s in seen if s == LocalizationState.LOST]
+    assert lost and 450 < lost[0] < 650
+    assert seen[-1][1] == LocalizationState.LOCALIZED and min(lost) < 650 <= max(lost) + 200
