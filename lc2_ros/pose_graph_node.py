@@ -31,7 +31,9 @@ The core is :class:`lc2_core.pipeline.PoseGraphStage`.
 Dropped inputs: ``bad_odometry``, the odometry-order reasons (``stamp_backwards``,
 ``stamp_jump``, ``odom_jump``), ``malformed_candidates`` (not a candidate table),
 ``bad_candidate`` (non-finite geotag ...), ``no_keyframe`` (candidates for a stamp with no
-keyframe), ``candidates_overflow``.
+keyframe), ``candidates_overflow``, ``too_many_candidates`` (a table of more than
+``nodes.max_candidates_per_message`` rows), ``loops_per_keyframe`` (beyond
+``pose_graph.max_loops_per_keyframe``).
 """
 
 from __future__ import annotations
