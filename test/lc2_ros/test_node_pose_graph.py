@@ -103,7 +103,10 @@ def test_loops_correct_the_drift(ros: Any) -> None:
     assert ros.spin_until(lambda: len(corrected) == len(od) and len(tfs) > 0)
     assert ros.spin_until(lambda: len(tfs) == len(od) - (stamp_to_ns(tfs[0].header.stamp)
                                                          - T0) // (S // 10))
-    assert [m.data for m in states] == ["not_localized", "localizing", "localized"]
+    # the states in order (a subscriber that matched late gets the latched current one)
+    order = ["not_localized", "localizing", "localized"]
+    seen = [m.data for m in states]
+    assert seen and seen == order[len(order) - len(seen):], seen
     assert node.diag.snapshot()["drops"] == {}
     by_stamp = {stamp_to_ns(m.header.stamp): odometry_to_matrix(m) for m in corrected}
     assert {m.header.frame_id for m in corrected} == {"map"}
