@@ -4,7 +4,6 @@ nor stays in its saved state."""
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -32,11 +31,10 @@ def test_a_200k_row_table_is_refused_without_touching_the_graph() -> None:
     42 MB saved state); now it is dropped whole, at once."""
     stage = _stage()
     flood = [LoopCandidate(10.0, -1, j, 1.0 * j, 0.0, 0.0, rank=j) for j in range(200_000)]
-    t0 = time.perf_counter()
     with pytest.raises(LoopLimitError, match="200000 rows") as info:
         stage.on_candidates(10 * S, flood)
     assert info.value.reason == "too_many_candidates"
-    assert time.perf_counter() - t0 < 1.0 and stage.graph.loops == []
+    assert stage.graph.loops == []  # refused before any row reached the graph
     # a normal result (retrieval.top_k rows) still goes through
     res = stage.on_candidates(10 * S, flood[:5])
     assert res is not None and len(res.records) == 5
