@@ -12,6 +12,7 @@ from lc2_core.errors import TrajectoryError
 
 __all__ = [
     "matrix_to_quaternion",
+    "path_length",
     "pose_matrix",
     "quaternion_to_matrix",
     "se3_inverse",
@@ -97,3 +98,10 @@ def yaw_of(t: np.ndarray) -> np.ndarray:
     """Heading (rotation about z, radians) of poses (..., 4, 4)."""
     t = np.asarray(t)
     return np.arctan2(t[..., 1, 0], t[..., 0, 0])
+
+
+def path_length(points: np.ndarray) -> np.ndarray:
+    """(N,) distance travelled along ``points`` ((N, D), in order) up to each point."""
+    pts = np.asarray(points, dtype=np.float64)
+    steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])

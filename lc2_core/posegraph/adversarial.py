@@ -23,18 +23,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from lc2_core.geometry import path_length
 from lc2_core.posegraph.candidates import LoopCandidate
 from lc2_core.posegraph.errors import PoseGraphError
 
 __all__ = ["ADVERSARIAL_KINDS", "adversarial_candidates"]
 
 ADVERSARIAL_KINDS = ("shift", "random", "hub")
-
-
-def _route_length(xy: np.ndarray) -> np.ndarray:
-    """(M,) path length along the database route (its images in capture order)."""
-    steps = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(steps)])
 
 
 def adversarial_candidates(
@@ -96,7 +91,7 @@ def adversarial_candidates(
     queries = np.flatnonzero(d[np.arange(len(q)), nearest] <= positive_radius_m)
     replaced = set(rng.choice(queries, size=round(false_ratio * len(queries)),
                               replace=False).tolist())
-    s = _route_length(dbp[:, :2])
+    s = path_length(dbp[:, :2])  # along the database route (its images in capture order)
     hub = int(rng.integers(len(dbp)))
     out = []
     for qi in queries:

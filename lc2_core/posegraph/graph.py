@@ -56,7 +56,7 @@ import scipy.linalg
 from scipy.stats import chi2
 
 from lc2_core.config import PoseGraphConfig
-from lc2_core.geometry import se3_inverse
+from lc2_core.geometry import path_length, se3_inverse
 from lc2_core.posegraph.candidates import LoopCandidate
 from lc2_core.posegraph.consistency import odometry_consistency
 from lc2_core.posegraph.errors import PoseGraphError, UnknownKeyframeError
@@ -266,8 +266,7 @@ class LoopGraph:
     @property
     def path_length(self) -> np.ndarray:
         """(N,) travelled distance along the odometry at each keyframe."""
-        steps = np.linalg.norm(np.diff(self.odom_poses[:, :3, 3], axis=0), axis=1)
-        return np.concatenate([[0.0], np.cumsum(steps)])
+        return path_length(self.odom_poses[:, :3, 3])
 
     def graph_with(self, active: np.ndarray, kernel: str = "none",
                    width: float = 1.0) -> gtsam.NonlinearFactorGraph:

@@ -49,7 +49,7 @@ import gtsam
 import numpy as np
 
 from lc2_core.config import PoseGraphConfig
-from lc2_core.geometry import se3_inverse
+from lc2_core.geometry import path_length, se3_inverse
 from lc2_core.io import atomic_open
 from lc2_core.posegraph.candidates import LoopCandidate
 from lc2_core.posegraph.consistency import odometry_consistency
@@ -99,14 +99,6 @@ class LocalizationState(StrEnum):
     LOST = "lost"  #: localized before, but the latest loops all disagree with the solution
 
 
-def _path_length(odom: list[np.ndarray]) -> list[float]:
-    """Horizontal odometry path length at each keyframe."""
-    if not odom:
-        return []
-    steps = np.linalg.norm(np.diff(np.stack(odom)[:, :2, 3], axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(steps)]).tolist()
-
-
 def _retestable(reason: str) -> bool:
     """A rejected loop whose verdict may change as the graph grows (not a pre-graph gate)."""
     return reason == "low_information" or reason.startswith("odometry_")
@@ -144,7 +136,7 @@ class OnlinePoseGraph:
         self.stamp_tolerance_s = stamp_tolerance_s
         self._stamps: list[float] = []
         self._odom: list[np.ndarray] = []
-        self._path: list[float] = []  # horizontal odometry path length at each keyframe
+        self._path: list[float] = []  # odometry path length at each keyframe
         self._loops: list[LoopRecord] = []
         self._per_keyframe: dict[int, int] = {}  # loop candidates per keyframe (flood bound)
         self._geotags: set[int] = set()
@@ -236,8 +228,9 @@ class OnlinePoseGraph:
                 odometry_noise(self.cfg)))
             values.insert(keyframe_key(k), gtsam.Pose3(prev @ rel))
         self._stamps.append(float(stamp))
-        self._path.append(self._path[-1] + float(np.linalg.norm(pose[:2, 3]
-                                                                - self._odom[-1][:2, 3]))
+        # as LoopGraph.path_length, so the online gate judges the windows the batch one does
+        self._path.append(self._path[-1] + float(np.linalg.norm(pose[:3, 3]
+                                                                - self._odom[-1][:3, 3]))
                           if self._odom else 0.0)
         self._odom.append(pose)
         self._update(factors, values)
@@ -627,7 +620,8 @@ class OnlinePoseGraph:
             n = len(data["stamps"])
             self._stamps = [float(s) for s in data["stamps"]]
             self._odom = list(np.asarray(data["odom"], dtype=np.float64))
-            self._path = _path_length(self._odom)
+            self._path = (path_length(np.stack(self._odom)[:, :3, 3]).tolist()
+                          if self._odom else [])
             estimate = np.asarray(data["estimate"], dtype=np.float64)
             decisions = meta["decisions"]
             for i in range(len(data["loop_stamp"])):

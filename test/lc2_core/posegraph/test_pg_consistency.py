@@ -85,6 +85,10 @@ def test_adversarial_kinds_make_the_wrong_matches_they_name(town) -> None:
     with pytest.raises(Exception, match="unknown adversarial kind"):
         adversarial_candidates("nosuch", *args)
     assert set(ADVERSARIAL_KINDS) == {"shift", "random", "hub"}
+    # the CLI keeps its own copy (importing the pose graph costs seconds at parser build)
+    from lc2_core.cli.eval_loops import ADVERSARIAL_KINDS as CLI_KINDS
+
+    assert CLI_KINDS == ADVERSARIAL_KINDS
 
 
 def _gate(town, loops, cfg=CFG):
