@@ -36,6 +36,7 @@ from lc2_core.database import (
 )
 from lc2_core.database.build import build_database
 from lc2_core.database.sources import Sample
+from lc2_core.frame import camera_from_config
 
 __all__ = ["place_like_descriptors", "run"]
 
@@ -135,7 +136,7 @@ def run(n: int = 100_000, n_queries: int = 1000, build_images: int = 256) -> dic
     # build throughput: light encoder, camera-sized images, default (auto) inference path
     bs = cfg.database.batch_size
     src = _SyntheticDisparity(build_images, cfg.camera.height, cfg.camera.width)
-    warm = np.stack([model.prepare_disparity(src._base[0])] * bs)
+    warm = np.stack([model.prepare_disparity(src._base[0], camera_from_config(cfg.camera))] * bs)
     model.disparity_encoder.encode(warm)  # one-time inference-path selection
     with tempfile.TemporaryDirectory(prefix="lc2-bench-db-") as tmp:
         _, stats = build_database(Path(tmp) / "db", src, model, cfg, progress=False)

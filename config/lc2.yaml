@@ -19,6 +19,8 @@
       height: 512  # Image height, pixels. [> 0, <= 8192]
       hfov_deg: 90.0  # Horizontal field of view, degrees. [> 0.0, < 180.0]
       yaw_deg: 0.0  # Camera yaw relative to the LiDAR x axis (CCW), degrees. [>= -180.0, <= 180.0]
+      pitch_deg: 0.0  # Camera pitch relative to the LiDAR (nose up positive), degrees. [>= -45.0, <= 45.0]
+      roll_deg: 0.0  # Camera roll about its forward axis relative to the LiDAR, degrees. [>= -45.0, <= 45.0]
       extrinsic_xyz_m: [0.1, 0.0, -0.1]  # Camera optical centre in the LiDAR frame (x, y, z), metres.
     depth:  # The shared depth domain: inverse depth, scale-normalised per image.
       min_depth_m: 0.5  # Depths below this are invalid. [> 0.0]
@@ -29,8 +31,9 @@
       pooling: netvlad  # Pooling: 'gem' (phase 1) or 'netvlad' (phase 2). [one of gem|netvlad]
       clusters: 64  # NetVLAD clusters. [>= 1, <= 1024]
       pca_dim: 256  # Output dimension of the PCA-whitening projection; 0 = none (256 float32 = 1 KB per database entry). [>= 0, <= 65536]
-      input_height: 32  # Network input height (rows; a 64-beam range crop is halved). [>= 8, <= 2048]
-      input_width: 128  # Network input width for a camera-FoV crop (90 deg of a 1024-column panorama is 256 columns, halved). [>= 8, <= 8192]
+      input_height: 32  # Network input height: rows over input_band_deg. [>= 8, <= 2048]
+      input_width: 128  # Network input width: the camera's horizontal FoV. [>= 8, <= 8192]
+      input_band_deg: [22.5, -22.5]  # Elevation band (top, bottom) of the network input in the camera frame, degrees: both encoders see these rows, whatever the LiDAR (rows it does not see are invalid). A trained model's own band replaces this.
       weights: ''  # Model directory (safetensors + JSON); '' = the shipped model.
       inference: auto  # Inference path: auto, eager, bf16 or onnx. [one of auto|eager|bf16|onnx]
       device: auto  # auto (CUDA when present), cpu or cuda. [one of auto|cpu|cuda]
@@ -131,6 +134,7 @@
       tau: 0.5  # Contrastive-loss margin tau (the paper's 0.5). [> 0.0]
       scale_aug: 0.2  # Disparity scale augmentation r: factor in [1-r, 1+r]. [>= 0.0, < 1.0]
       fov_crops: 8  # FoV crops of the range panorama (the paper's eight). [>= 1, <= 64]
+      sensor_variants: 1  # Range inputs per place: the dataset's own LiDAR, plus (n - 1) sensors drawn from presets and random beam tables, each a subset of the scan's rows (lc2_core.train.augment); one is drawn per place each epoch. [>= 1, <= 16]
       phase1_epochs: 3  # Phase-1 (GeM, contrastive) epochs. [>= 0]
       phase1_places: 8  # Places per phase-1 batch (each with its neighbours). [>= 2]
       phase1_lr: 0.001  # Phase-1 Adam learning rate. [> 0.0]
@@ -173,6 +177,7 @@
       street_width_m: 12.0  # Street width between blocks (curb to curb), metres. [>= 6.0]
       open_block_fraction: 0.15  # Fraction of blocks that are parks / open lots. [>= 0.0, <= 1.0]
       route_length_m: 1000.0  # Length driven by each session, metres. [> 0.0]
+      route_shape: loop  # Reference route: 'loop' (street centre lines around a set of blocks) or 'curvy' (a random smooth closed curve crossing the blocks at angles, the town carved around it: curves and streets at angles for the generalisation matrix). [one of loop|curvy]
       trajectory_file: ''  # Drive this TUM / KITTI trajectory's shape instead of a street loop (the town is carved around it); '' = street loop.
       trajectory_format: auto  # Format of trajectory_file (auto: .tum/.txt with 8 columns = TUM, 12 = KITTI). [one of auto|tum|kitti]
       scan_spacing_m: 1.0  # Travelled distance between LiDAR scans (used when scan_rate_hz is 0). [> 0.0]

@@ -1,8 +1,9 @@
 # Training recipe of the shipped light model (lc2_core/models/lc2-light/), on a training
-# town of another seed than the default benchmark (0) and the validation town (2) (see the
-# README's model section):
-#   lc2 sim --out out/train_town_big --seed 3 --blocks 7 --length 2000 --sessions day1,day2,day3,night,night2 --no-bags --no-png
-#   lc2 train --config config/train_light.yaml --data out/train_town_big --out out/lc2-light
+# town of another seed than the default benchmark (0) and the validation town (2), scanned
+# by a dense LiDAR (OS1-128) whose rows the sensor augmentation subsamples into other
+# sensors (train.sensor_variants; docs/generalisation.md):
+#   lc2 sim --out out/train_town_128 --seed 3 --blocks 7 --length 2000 --sessions day1,day2,day3,night,night2 --lidar os1-128 --no-bags --no-png
+#   lc2 train --config config/train_light.yaml --data out/train_town_128 --out out/lc2-light
 # pooling 'gem' stops after phase 1 (GeM + psi-contrastive): in the runs we could afford on
 # 2 shared cores, phase 2 (NetVLAD + triplets; pooling: netvlad) lowered the cross-modal
 # recall. Phase 1 runs 64 epochs with a per-step cosine decay of the learning rate to 5 %
@@ -29,4 +30,5 @@ train:
   phase2_batch: 16
   phase2_lr: 0.0001
   steps_per_epoch: 60
+  sensor_variants: 3
   negatives: 5

@@ -96,6 +96,10 @@ class CameraConfig:
     hfov_deg: float = _p(90.0, "Horizontal field of view, degrees.", gt=0.0, lt=180.0)
     yaw_deg: float = _p(0.0, "Camera yaw relative to the LiDAR x axis (CCW), degrees.",
                         ge=-180.0, le=180.0)
+    pitch_deg: float = _p(0.0, "Camera pitch relative to the LiDAR (nose up positive), "
+                          "degrees.", ge=-45.0, le=45.0)
+    roll_deg: float = _p(0.0, "Camera roll about its forward axis relative to the LiDAR, "
+                         "degrees.", ge=-45.0, le=45.0)
     extrinsic_xyz_m: list[float] = _p(
         [0.1, 0.0, -0.1], "Camera optical centre in the LiDAR frame (x, y, z), metres."
     )
@@ -122,10 +126,14 @@ class ModelConfig:
     clusters: int = _p(64, "NetVLAD clusters.", ge=1, le=1024)
     pca_dim: int = _p(256, "Output dimension of the PCA-whitening projection; 0 = none "
                       "(256 float32 = 1 KB per database entry).", ge=0, le=65536)
-    input_height: int = _p(32, "Network input height (rows; a 64-beam range crop is "
-                           "halved).", ge=8, le=2048)
-    input_width: int = _p(128, "Network input width for a camera-FoV crop (90 deg of a "
-                          "1024-column panorama is 256 columns, halved).", ge=8, le=8192)
+    input_height: int = _p(32, "Network input height: rows over input_band_deg.",
+                           ge=8, le=2048)
+    input_width: int = _p(128, "Network input width: the camera's horizontal FoV.",
+                          ge=8, le=8192)
+    input_band_deg: list[float] = _p(
+        [22.5, -22.5], "Elevation band (top, bottom) of the network input in the camera "
+        "frame, degrees: both encoders see these rows, whatever the LiDAR (rows it does not "
+        "see are invalid). A trained model's own band replaces this.")
     weights: str = _p("", "Model directory (safetensors + JSON); '' = the shipped model.")
     inference: str = _p("auto", "Inference path: auto, eager, bf16 or onnx.",
                         choices=("auto", "eager", "bf16", "onnx"))
@@ -362,6 +370,10 @@ class TrainConfig:
     scale_aug: float = _p(0.2, "Disparity scale augmentation r: factor in [1-r, 1+r].",
                           ge=0.0, lt=1.0)
     fov_crops: int = _p(8, "FoV crops of the range panorama (the paper's eight).", ge=1, le=64)
+    sensor_variants: int = _p(1, "Range inputs per place: the dataset's own LiDAR, plus "
+                              "(n - 1) sensors drawn from presets and random beam tables, "
+                              "each a subset of the scan's rows (lc2_core.train.augment); "
+                              "one is drawn per place each epoch.", ge=1, le=16)
     phase1_epochs: int = _p(3, "Phase-1 (GeM, contrastive) epochs.", ge=0)
     phase1_places: int = _p(8, "Places per phase-1 batch (each with its neighbours).", ge=2)
     phase1_lr: float = _p(1e-3, "Phase-1 Adam learning rate.", gt=0.0)
@@ -435,6 +447,11 @@ class SimConfig:
     open_block_fraction: float = _p(0.15, "Fraction of blocks that are parks / open lots.",
                                     ge=0.0, le=1.0)
     route_length_m: float = _p(1000.0, "Length driven by each session, metres.", gt=0.0)
+    route_shape: str = _p("loop", "Reference route: 'loop' (street centre lines around a set "
+                          "of blocks) or 'curvy' (a random smooth closed curve crossing the "
+                          "blocks at angles, the town carved around it: curves and streets "
+                          "at angles for the generalisation matrix).",
+                          choices=("loop", "curvy"))
     trajectory_file: str = _p("", "Drive this TUM / KITTI trajectory's shape instead of a "
                               "street loop (the town is carved around it); '' = street loop.")
     trajectory_format: str = _p("auto", "Format of trajectory_file (auto: .tum/.txt with 8 "

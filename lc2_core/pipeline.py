@@ -72,6 +72,7 @@ import numpy as np
 
 from lc2_core.config import Config
 from lc2_core.errors import LoopLimitError, ProjectionError, SparseQueryError, StampError
+from lc2_core.frame import camera_from_config
 from lc2_core.keyframes import Keyframe, KeyframeSelector, OdometryGate, StampedPose
 from lc2_core.projection import project, unproject
 from lc2_core.sensors import lidar_from_config
@@ -236,8 +237,9 @@ class EncoderStage:
     """Descriptors of range images (LiDAR queries) and disparity images (camera queries).
 
     Args:
-        cfg: ``model`` (weights directory, inference path, device, threads) and ``camera``
-            (the FoV crop of the range panorama the encoder sees).
+        cfg: ``model`` (weights directory, inference path, device, threads), ``sensor`` (the
+            LiDAR whose range images arrive) and ``camera`` (the database camera, whose view
+            of the scan the range encoder sees: :mod:`lc2_core.frame`).
         model: an already loaded :class:`~lc2_core.model.LC2Model`; loaded from
             ``model.weights`` (or the shipped model) when ``None``.
 
@@ -251,6 +253,8 @@ class EncoderStage:
         self._cfg = cfg
         weights = Path(cfg.model.weights) if cfg.model.weights else None
         self.model = model if model is not None else load_model(weights, cfg.model)
+        self.lidar = lidar_from_config(cfg.sensor)
+        self.camera = camera_from_config(cfg.camera)
 
     def warmup(self) -> None:
         """Encode blank inputs of the batch shapes the stage uses (a range query's crops,
@@ -278,7 +282,7 @@ class EncoderStage:
                 ``retrieval.min_valid_fraction``: an empty image would still give unit
                 descriptors, hence candidates.
         """
-        cam, r = self._cfg.camera, self._cfg.retrieval
+        r = self._cfg.retrieval
         img = np.asarray(range_image)
         valid = float(np.count_nonzero(np.isfinite(img) & (img > 0))) / max(img.size, 1)
         if valid < r.min_valid_fraction:
@@ -286,11 +290,11 @@ class EncoderStage:
                                    f"retrieval.min_valid_fraction {r.min_valid_fraction:.1%}",
                                    valid)
         return self.model.range_encoder.encode(self.model.prepare_range_crops(
-            range_image, cam.hfov_deg, cam.yaw_deg, r.query_crops, r.query_jitter_deg))
+            range_image, self.lidar, self.camera, r.query_crops, r.query_jitter_deg))
 
     def encode_disparity(self, disparity: np.ndarray) -> np.ndarray:
         """(H, W) unscaled camera disparity -> (D,) descriptor."""
-        x = self.model.prepare_disparity(disparity)
+        x = self.model.prepare_disparity(disparity, self.camera)
         return self.model.disparity_encoder.encode(x[None])[0]
 
 
@@ -363,7 +367,11 @@ class RetrievalStage:
         if not cfg.database.path:
             raise DatabaseError("database.path is not set: point it at a database directory "
                                 "(lc2 db build)")
-        return load_database(cfg.database.path, encoder=database_encoder_info(cfg))
+        from lc2_core.database import check_camera
+
+        db = load_database(cfg.database.path, encoder=database_encoder_info(cfg))
+        check_camera(db, camera_from_config(cfg.camera))
+        return db
 
     def reconfigure(self, cfg: Config, database: Database | None = None) -> None:
         """Use new retrieval settings and optionally a new database (after a live change)."""

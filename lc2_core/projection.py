@@ -30,6 +30,7 @@ __all__ = [
     "fov_crops",
     "pixel_coordinates",
     "project",
+    "row_elevations",
     "unproject",
 ]
 
@@ -160,6 +161,17 @@ def project(points: np.ndarray, lidar: LidarModel, *, height: int = 0, width: in
     return RangeImage(rng.reshape(h, w), index.reshape(h, w))
 
 
+def row_elevations(lidar: LidarModel, height: int = 0) -> np.ndarray:
+    """(H,) elevation of each range-image row's centre, radians, top row first: the beam
+    table when the image has one row per beam of a non-uniform sensor, else ``H`` uniform
+    rows over the vertical FoV (the rows :func:`pixel_coordinates` assigns)."""
+    h = height or lidar.beams
+    if lidar.uniform or h != lidar.beams:
+        span = np.radians(lidar.fov_up_deg - lidar.fov_down_deg)
+        return np.radians(lidar.fov_up_deg) - (np.arange(h) + 0.5) * span / h
+    return np.radians(np.asarray(lidar.elevations_deg, dtype=np.float64))
+
+
 def unproject(range_image: np.ndarray, lidar: LidarModel) -> np.ndarray:
     """Points of a range image made by :func:`project` (without ``ring``), in the sensor
     frame: each return along its pixel's centre ray, so a point comes back within half a
@@ -183,11 +195,7 @@ def unproject(range_image: np.ndarray, lidar: LidarModel) -> np.ndarray:
     if rng.ndim != 2:
         raise ProjectionError(f"range image must be H x W, got shape {rng.shape}")
     h, w = rng.shape
-    if lidar.uniform or h != lidar.beams:
-        span = np.radians(lidar.fov_up_deg - lidar.fov_down_deg)
-        el = np.radians(lidar.fov_up_deg) - (np.arange(h) + 0.5) * span / h
-    else:
-        el = np.radians(np.asarray(lidar.elevations_deg, dtype=np.float64))
+    el = row_elevations(lidar, h)
     rows, cols = np.nonzero(np.isfinite(rng) & (rng > 0))
     az = np.pi * (1.0 - (2.0 * cols + 1.0) / w)
     e = el[rows]

@@ -65,9 +65,8 @@ def _self_database(dataset: Path, session: str, cfg, out: Path) -> Path:
     rot = ds.camera.T_lidar_camera[:3, :3]
     structure = np.stack([stored_structure(np.asarray(d, np.float32), ds.camera.K,
                                            cfg.registration, rot) for d in s.disparity])
-    x = np.stack([model.prepare_range(np.asarray(s.range_images[i], np.float32),
-                                      cfg.camera.hfov_deg, cfg.camera.yaw_deg)
-                  for i in s.image_scan_index])
+    x = np.stack([model.prepare_range(np.asarray(s.range_images[i], np.float32), ds.lidar,
+                                      ds.camera) for i in s.image_scan_index])
     g = s.geotags
     part = PartData(session, f"range descriptors of {session}",
                     model.range_encoder.encode(x).astype(np.float32),

@@ -14,7 +14,7 @@ import typing
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["config_value", "non_negative_seconds", "positive_seconds"]
+__all__ = ["config_value", "non_negative_seconds", "positive_number", "positive_seconds"]
 
 
 def _number(text: str, integer: bool) -> int | float:
@@ -55,6 +55,14 @@ def non_negative_seconds(text: str) -> float:
     value = float(_number(text, False))
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0 s, got {text}")
+    return value
+
+
+def positive_number(text: str) -> float:
+    """A finite number > 0 (radii, thresholds)."""
+    value = float(_number(text, False))
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
     return value
 
 

@@ -1,4 +1,5 @@
-"""``lc2 eval``: evaluation sub-commands (``recall``, ``loops``, ``g2o``; see EVAL_COMMANDS).
+"""``lc2 eval``: evaluation sub-commands (``recall``, ``loops``, ``g2o``, ``matrix``; see
+EVAL_COMMANDS).
 
 A sub-command is a ``"module:function"`` entry in :data:`EVAL_COMMANDS`; the function is
 called as ``function(sub, name)`` with the ``lc2 eval`` subparsers and must add its parser
@@ -18,6 +19,7 @@ EVAL_COMMANDS: dict[str, str] = {
     "recall": "lc2_core.cli.eval_cmd:add_recall_parser",
     "loops": "lc2_core.cli.eval_loops:add_loops_parser",
     "g2o": "lc2_core.cli.eval_g2o:add_g2o_parser",
+    "matrix": "lc2_core.cli.eval_matrix:add_matrix_parser",
 }
 
 

@@ -19,6 +19,10 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
     p.add_argument("--out", type=Path, required=True,
                    help="model directory (model.safetensors, config.json, metrics.jsonl, "
                    "checkpoint/)")
+    p.add_argument("--finetune", action="store_true",
+                   help="start from --model (default: the shipped model) instead of random "
+                   "weights; its architecture, input size and band are kept")
+    p.add_argument("--model", type=Path, help="with --finetune: the model to start from")
     p.add_argument("--resume", action="store_true",
                    help="continue from OUT/checkpoint after its last finished epoch")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -49,12 +53,22 @@ def parse_overrides(items: list[str]) -> dict[str, object]:
 def run(args: argparse.Namespace) -> int:
     """Train, write the model, print the summary."""
     from lc2_core.config import load_config
+    from lc2_core.errors import ConfigError
     from lc2_core.train.trainer import train
 
     cfg = load_config(args.config, overrides=parse_overrides(args.set))
     command = "lc2 " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    start = None
+    if args.model is not None and not args.finetune:
+        raise ConfigError("--model is only used with --finetune")
+    if args.finetune:
+        from lc2_core.model import load_model
+        from lc2_core.train.trainer import finetune_config
+
+        start = load_model(args.model)
+        cfg = finetune_config(cfg, start)
     res = train(args.data, cfg, args.out, resume=args.resume, progress=not args.quiet,
-                command=command)
+                command=command, start=start)
     print(f"lc2 train: model written to {res.out_dir} in {res.seconds:.0f} s; "
           + ", ".join(f"{k} {v:.4f}" for k, v in res.final.items()))
     return 0

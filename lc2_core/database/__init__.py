@@ -9,6 +9,7 @@ with a radius prior), ``sources`` (dataset sessions, image folders + geotag CSV,
 from __future__ import annotations
 
 from lc2_core.database.errors import (
+    CameraMismatchError,
     DatabaseError,
     DepthPluginError,
     DescriptorError,
@@ -32,6 +33,8 @@ from lc2_core.database.store import (
     PartData,
     VerifyReport,
     append_database,
+    camera_record,
+    check_camera,
     create_database,
     load_database,
     read_manifest,
@@ -41,6 +44,7 @@ from lc2_core.database.store import (
 
 __all__ = [
     "GEOTAG_COLUMNS",
+    "CameraMismatchError",
     "Candidate",
     "Database",
     "DatabaseError",
@@ -55,7 +59,9 @@ __all__ = [
     "VerifyReport",
     "append_database",
     "best_of_rows",
+    "camera_record",
     "candidates",
+    "check_camera",
     "check_queries",
     "create_database",
     "index_spec",

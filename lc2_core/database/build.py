@@ -39,7 +39,7 @@ from lc2_core.database.store import (
 )
 
 __all__ = ["BuildStats", "append_source", "build_database", "encode_source",
-           "structure_params", "to_disparity"]
+           "source_camera", "structure_params", "to_disparity"]
 
 log = logging.getLogger(__name__)
 
@@ -99,10 +99,22 @@ def structure_params(source: ImageSource, cfg: Config) -> dict[str, Any] | None:
             "R_body_optical": np.asarray(cam.T_lidar_camera, dtype=np.float64)[:3, :3].tolist()}
 
 
+def source_camera(source: ImageSource, cfg: Config) -> Any:
+    """The camera of a source's images: its own (a dataset session knows it), else the
+    configured ``camera.*``. The disparity input is cut for it and the manifest records it."""
+    from lc2_core.frame import camera_from_config
+
+    cam = getattr(source, "camera", None)
+    return cam if cam is not None else camera_from_config(cfg.camera)
+
+
 def _part(source: ImageSource, cfg: Config, desc: np.ndarray, geo: np.ndarray,
           names: list[str], structure: np.ndarray | None) -> PartData:
+    from lc2_core.database.store import camera_record
+
     return PartData(source.name, source.description, desc, geo, names, structure,
-                    structure_params(source, cfg) if structure is not None else None)
+                    structure_params(source, cfg) if structure is not None else None,
+                    camera_record(source_camera(source, cfg)))
 
 
 def encode_source(source: ImageSource, model: Any, cfg: Config, *,
@@ -123,6 +135,7 @@ def encode_source(source: ImageSource, model: Any, cfg: Config, *,
     from lc2_core.registration import stored_structure
 
     cam = getattr(source, "camera", None)
+    view = source_camera(source, cfg)
     structure: list[np.ndarray] = []
     enc = model.disparity_encoder
     batch_size = cfg.database.batch_size
@@ -138,7 +151,7 @@ def encode_source(source: ImageSource, model: Any, cfg: Config, *,
             if cam is not None:
                 structure.append(stored_structure(disp, cam.K, cfg.registration,
                                                   cam.T_lidar_camera[:3, :3]))
-            batch.append(np.asarray(model.prepare_disparity(disp), dtype=np.float32))
+            batch.append(np.asarray(model.prepare_disparity(disp, view), dtype=np.float32))
             geotags.append(np.asarray(sample.geotag, dtype=np.float64))
             names.append(sample.name)
             if len(batch) == batch_size:

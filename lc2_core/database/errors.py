@@ -5,6 +5,7 @@ from __future__ import annotations
 from lc2_core.errors import Lc2Error
 
 __all__ = [
+    "CameraMismatchError",
     "DatabaseError",
     "DepthPluginError",
     "DescriptorError",
@@ -39,6 +40,11 @@ class DescriptorError(DatabaseError):
 
 class EncoderMismatchError(DatabaseError):
     """The database was built by another encoder (weights hash, dimension or modality)."""
+
+
+class CameraMismatchError(DatabaseError):
+    """The database's images come from another camera geometry than the one the range
+    queries are rendered for (``camera.*``): its descriptors would not meet theirs."""
 
 
 class SourceError(DatabaseError):

@@ -15,6 +15,8 @@ from lc2_core.database.build import to_disparity
 from lc2_core.database.depth_plugin import DepthPlugin
 from lc2_core.database.errors import SourceError
 from lc2_core.database.sources import IMAGE_SUFFIXES, Sample, read_image
+from lc2_core.frame import camera_from_config
+from lc2_core.sensors import lidar_from_config
 
 __all__ = ["describe_files", "query_files"]
 
@@ -39,33 +41,34 @@ def query_files(paths: Sequence[str | Path]) -> list[Path]:
 
 
 def describe_files(model: Any, files: Sequence[Path], cfg: Config, *, kind: str = "disparity",
-                   plugin: DepthPlugin | None = None, hfov_deg: float | None = None,
-                   yaw_deg: float | None = None) -> np.ndarray:
+                   plugin: DepthPlugin | None = None, yaw_deg: float = 0.0) -> np.ndarray:
     """Descriptors of query image files, batched.
 
     Args:
         model: an ``LC2Model``.
         files: image files (see :func:`lc2_core.database.sources.read_image`).
-        cfg: configuration (database batch size; camera FoV and yaw for range crops).
+        cfg: configuration (database batch size; the camera and, for range images, the
+            LiDAR: :mod:`lc2_core.frame`).
         kind: ``disparity``, ``depth``, ``rgb`` (needs ``plugin``) or ``range`` (a LiDAR
-            range panorama in metres, cropped to the camera FoV and encoded by the range
+            range image in metres, rendered into the camera's view and encoded by the range
             encoder).
         plugin: depth model for RGB images.
-        hfov_deg, yaw_deg: range crop; default ``cfg.camera``.
+        yaw_deg: range images: the camera's view turned by this (CCW, degrees).
 
     Returns:
         (len(files), D) float32 unit descriptors.
     """
+    camera = camera_from_config(cfg.camera)
     if kind == "range":
         enc = model.range_encoder
-        hfov = cfg.camera.hfov_deg if hfov_deg is None else hfov_deg
-        yaw = cfg.camera.yaw_deg if yaw_deg is None else yaw_deg
-        inputs = [model.prepare_range(read_image(f).astype(np.float32), hfov, yaw)
-                  for f in files]
+        lidar = lidar_from_config(cfg.sensor)
+        inputs = [model.prepare_range(read_image(f).astype(np.float32), lidar, camera,
+                                      yaw_deg) for f in files]
     else:
         enc = model.disparity_encoder
         inputs = [model.prepare_disparity(to_disparity(Sample(read_image(f), np.zeros(8),
-                                                              f.name), kind, cfg, plugin))
+                                                              f.name), kind, cfg, plugin),
+                                          camera)
                   for f in files]
     bs = cfg.database.batch_size
     return np.concatenate([np.asarray(enc.encode(np.stack(inputs[i:i + bs])), np.float32)

@@ -49,7 +49,12 @@ from typing import Any
 
 import numpy as np
 
-from lc2_core.database.errors import DatabaseError, EncoderMismatchError, IntegrityError
+from lc2_core.database.errors import (
+    CameraMismatchError,
+    DatabaseError,
+    EncoderMismatchError,
+    IntegrityError,
+)
 from lc2_core.io import atomic_open, atomic_write_json, clean_stale_staging, staging_prefix
 
 __all__ = [
@@ -63,6 +68,8 @@ __all__ = [
     "PartData",
     "VerifyReport",
     "append_database",
+    "camera_record",
+    "check_camera",
     "create_database",
     "load_database",
     "read_manifest",
@@ -140,6 +147,10 @@ class PartData:
             rows are padding; :func:`lc2_core.registration.image_structure`).
         structure_params: how ``structure`` was made (recorded in the manifest; the
             registration settings and the camera intrinsics).
+        camera: the input geometry its descriptors were made for (recorded in the
+            manifest, checked against the range queries' camera by :func:`check_camera`):
+            ``{"width", "height", "K", "R_lidar_camera"}`` of the camera whose images the
+            disparity encoder saw.
     """
 
     name: str
@@ -149,6 +160,7 @@ class PartData:
     names: list[str]
     structure: np.ndarray | None = None
     structure_params: dict[str, Any] | None = None
+    camera: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         d, g = self.descriptors, self.geotags
@@ -342,6 +354,7 @@ _FILE_KEYS = {"sha256": str, "bytes": int}
 _NPY_KEYS = {**_FILE_KEYS, "dtype": str, "shape": list}
 _PART_KEYS = {"name": str, "source": str, "count": int, "files": dict}
 _INDEX_KEYS = {"kind": str, "file": str, "params": dict}
+_CAMERA_KEYS = {"width": int, "height": int, "K": list, "R_lidar_camera": list}
 #: index kind -> the search parameter :func:`~lc2_core.database.search.read_index_file` sets.
 _INDEX_PARAM = {"ivf": "nprobe", "hnsw": "ef_search"}
 
@@ -386,6 +399,8 @@ def _check_nested(man: Mapping[str, Any], mpath: Path) -> None:
                                 f"a list of sizes")
     for k, part in enumerate(man["parts"]):
         _fields(mpath, f"parts[{k}]", part, _PART_KEYS)
+        if part.get("camera") is not None:
+            _check_camera_record(mpath, f"parts[{k}].camera", part["camera"])
         for kind, fname in part["files"].items():
             if fname not in man["files"]:
                 raise DatabaseError(f"{mpath}: parts[{k}] ({part['name']!r}): {kind} file "
@@ -403,6 +418,62 @@ def _check_nested(man: Mapping[str, Any], mpath: Path) -> None:
     origin = man.get("geodetic_origin")
     if origin is not None:
         _fields(mpath, "geodetic_origin", origin, dict.fromkeys(("lat", "lon", "alt"), _NUMBER))
+
+
+def _check_camera_record(mpath: Path, where: str, rec: Any) -> None:
+    _fields(mpath, where, rec, _CAMERA_KEYS)
+    for key in ("K", "R_lidar_camera"):
+        try:
+            arr = np.asarray(rec[key], dtype=np.float64)
+        except (TypeError, ValueError):
+            arr = np.zeros(0)
+        if arr.shape != (3, 3) or not np.isfinite(arr).all():
+            raise DatabaseError(f"{mpath}: {where}: {key} must be a 3 x 3 matrix of numbers")
+    if rec["width"] <= 0 or rec["height"] <= 0:
+        raise DatabaseError(f"{mpath}: {where}: width and height must be positive")
+
+
+def camera_record(camera: Any) -> dict[str, Any]:
+    """The manifest's record of a camera (a :class:`~lc2_core.dataset.CameraModel`): image
+    size, intrinsics and rotation in the LiDAR frame -- what the input frame depends on."""
+    return {"width": int(camera.width), "height": int(camera.height),
+            "K": np.asarray(camera.K, dtype=np.float64).tolist(),
+            "R_lidar_camera": np.asarray(camera.T_lidar_camera,
+                                         dtype=np.float64)[:3, :3].tolist()}
+
+
+def check_camera(db: Database, camera: Any, *, rel_tol: float = 0.02,
+                 angle_tol_deg: float = 1.0) -> None:
+    """Refuse a database whose parts were made for another camera geometry than
+    ``camera`` (the one range queries are rendered for): intrinsics relative to the image
+    size within ``rel_tol``, mounting rotation within ``angle_tol_deg``. Parts without a
+    record (older databases) are not checked.
+
+    Raises:
+        CameraMismatchError: naming the part and what differs.
+    """
+    want = camera_record(camera)
+    wk = np.asarray(want["K"]) / [[want["width"]], [want["height"]], [1.0]]
+    wr = np.asarray(want["R_lidar_camera"])
+    for part in db.manifest["parts"]:
+        rec = part.get("camera")
+        if rec is None:
+            continue
+        hk = np.asarray(rec["K"], dtype=np.float64) / [[rec["width"]], [rec["height"]], [1.0]]
+        scale = np.abs(wk[:2, :3]).max()
+        if np.abs(hk[:2, :3] - wk[:2, :3]).max() > rel_tol * scale:
+            raise CameraMismatchError(
+                f"{db.path}: part {part['name']!r} was built from a camera with "
+                f"intrinsics {np.round(hk[:2, :3], 3).tolist()} per image size, but the range "
+                f"queries are rendered for {np.round(wk[:2, :3], 3).tolist()} (camera.width, "
+                f"height, hfov_deg): set camera.* to the database's camera")
+        rel = np.asarray(rec["R_lidar_camera"], dtype=np.float64).T @ wr
+        angle = np.degrees(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1.0, 1.0)))
+        if angle > angle_tol_deg:
+            raise CameraMismatchError(
+                f"{db.path}: part {part['name']!r} was built from a camera mounted "
+                f"{angle:.1f} deg away from the configured one (camera.yaw_deg, pitch_deg, "
+                f"roll_deg): set camera.* to the database's camera")
 
 
 def _check_encoder(man: Mapping[str, Any], path: Path, expected: EncoderInfo) -> None:
@@ -741,6 +812,8 @@ def _write_part(stage: Path, written: list[str], seq: int, part: PartData
             "created": _now(), "files": files}
     if part.structure is not None:
         meta["structure"] = dict(part.structure_params or {})
+    if part.camera is not None:
+        meta["camera"] = dict(part.camera)
     return meta, entries
 
 

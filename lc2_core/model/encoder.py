@@ -6,9 +6,9 @@ disparity branches of an :class:`LC2Model` are two distinct encoders (no weight 
 
 Network input (both modalities): one (h, w) float32 image in the normalised disparity domain
 of :func:`lc2_core.depth.normalised_disparity` (inverse depth over its median, clipped at
-``depth.clip`` and divided by it: values in [0, 1], 0 = invalid). :meth:`LC2Model.prepare_range`
-and :meth:`LC2Model.prepare_disparity` turn a LiDAR range image and a camera disparity into
-that input.
+``depth.clip`` and divided by it: values in [0, 1], 0 = invalid) on the camera-defined grid of
+:mod:`lc2_core.frame`. :meth:`LC2Model.prepare_range` and :meth:`LC2Model.prepare_disparity`
+turn a LiDAR range image and a camera disparity into that input.
 
 Inference paths (:mod:`lc2_core.model.inference`): ``eager`` fp32, ``bf16`` autocast, ``onnx``
 (onnxruntime), or ``auto``: on the first batch of a given size, each path is timed and the
@@ -27,11 +27,13 @@ import torch.nn.functional as F
 from torch import nn
 
 from lc2_core.config import DepthConfig, ModelConfig
-from lc2_core.depth import normalised_disparity, resize_masked
+from lc2_core.dataset import CameraModel
+from lc2_core.errors import ProjectionError
+from lc2_core.frame import InputFrame, disparity_input, range_inputs
 from lc2_core.model.backbone import backbone_channels, build_backbone
 from lc2_core.model.errors import ModelError
 from lc2_core.model.pooling import GeM, NetVLAD
-from lc2_core.projection import crop_fov
+from lc2_core.sensors import LidarModel
 
 __all__ = ["MODALITIES", "Encoder", "LC2Model", "build_model", "crop_offsets_deg",
            "pick_device"]
@@ -183,27 +185,29 @@ class Encoder(nn.Module):
 class LC2Model(nn.Module):
     """The two branches and the preprocessing that feeds them.
 
+    Both branches see the camera-defined input frame of :mod:`lc2_core.frame`: the camera's
+    horizontal FoV over a fixed elevation band (``cfg.input_band_deg``), whatever the LiDAR.
+
     Attributes:
         cfg: the model section it was built from.
         depth: the disparity-domain settings used by the preprocessing.
-        disparity_rows: (top, bottom) fractions of the camera image kept by
-            :meth:`prepare_disparity`, the rows the LiDAR's vertical FoV covers
-            (``(0, 1)`` = the whole image).
+        frame: the input grid (size and elevation band).
         name: e.g. ``lc2-light``.
     """
 
     def __init__(self, cfg: ModelConfig, depth: DepthConfig | None = None, *,
-                 name: str | None = None,
-                 disparity_rows: tuple[float, float] = (0.0, 1.0)) -> None:
+                 name: str | None = None) -> None:
         super().__init__()
         self.cfg = cfg
         self.depth = depth or DepthConfig()
         self.name = name or f"lc2-{cfg.variant}"
-        top, bottom = float(disparity_rows[0]), float(disparity_rows[1])
-        if not 0.0 <= top < bottom <= 1.0:
-            raise ModelError(f"disparity_rows must satisfy 0 <= top < bottom <= 1, got "
-                             f"{disparity_rows}")
-        self.disparity_rows = (top, bottom)
+        band = tuple(float(b) for b in cfg.input_band_deg)
+        if len(band) != 2:
+            raise ModelError(f"model.input_band_deg must be [top, bottom], got {band}")
+        try:
+            self.frame = InputFrame(cfg.input_height, cfg.input_width, band)  # type: ignore[arg-type]
+        except ProjectionError as exc:
+            raise ModelError(f"model.input_band_deg: {exc}") from exc
         self.range_encoder = Encoder(cfg, "range", self.name)
         self.disparity_encoder = Encoder(cfg, "disparity", self.name)
 
@@ -220,22 +224,22 @@ class LC2Model(nn.Module):
         """(h, w) of a network input."""
         return (self.cfg.input_height, self.cfg.input_width)
 
-    def prepare_range(self, range_image: np.ndarray, camera_hfov_deg: float,
-                      camera_yaw_deg: float = 0.0) -> np.ndarray:
-        """A LiDAR range panorama to the network input for one camera-FoV crop.
+    def prepare_range(self, range_image: np.ndarray, lidar: LidarModel, camera: CameraModel,
+                      yaw_deg: float = 0.0) -> np.ndarray:
+        """A LiDAR range image to the network input of the camera's view turned by
+        ``yaw_deg`` (CCW) -- :func:`lc2_core.frame.range_inputs`.
 
-        Crop the columns a camera with this FoV and yaw (CCW from the LiDAR's x axis) sees
-        (:func:`lc2_core.projection.crop_fov`), resize without blending holes
-        (:func:`lc2_core.depth.resize_masked`), then map range to the normalised disparity
-        domain (:func:`lc2_core.depth.normalised_disparity`).
+        Raises:
+            ModelError: not a 2-D image.
+        """
+        return self.prepare_range_crops(range_image, lidar, camera, 1, 0.0, yaw_deg)[0]
 
-        Args:
-            range_image: (H, W) range in metres, 0 = no return.
-            camera_hfov_deg: horizontal FoV of the crop, degrees.
-            camera_yaw_deg: crop centre, degrees CCW from forward.
-
-        Returns:
-            (h, w) float32 network input.
+    def prepare_range_crops(self, range_image: np.ndarray, lidar: LidarModel,
+                            camera: CameraModel, count: int, jitter_deg: float = 0.0,
+                            yaw_deg: float = 0.0) -> np.ndarray:
+        """(C, h, w) network inputs of one range image's views at the camera's heading plus
+        ``yaw_deg`` and :func:`crop_offsets_deg` ``(count, jitter_deg)`` (the crops a LiDAR
+        query is matched through).
 
         Raises:
             ModelError: not a 2-D image.
@@ -243,31 +247,13 @@ class LC2Model(nn.Module):
         img = np.asarray(range_image, dtype=np.float32)
         if img.ndim != 2:
             raise ModelError(f"prepare_range expects an (H, W) range image, got {img.shape}")
-        img = np.where(np.isfinite(img), img, np.float32(0))
-        crop = crop_fov(img, camera_hfov_deg, camera_yaw_deg)
-        small = resize_masked(crop, *self.input_shape)
-        return normalised_disparity(small, self.depth)
+        return range_inputs(img, lidar, camera, self.frame,
+                            crop_offsets_deg(count, jitter_deg) + yaw_deg, self.depth)
 
-    def prepare_range_crops(self, range_image: np.ndarray, camera_hfov_deg: float,
-                            camera_yaw_deg: float, count: int, jitter_deg: float = 0.0
-                            ) -> np.ndarray:
-        """(C, h, w) network inputs of one panorama's crops at the camera yaw plus
-        :func:`crop_offsets_deg` ``(count, jitter_deg)`` (the crops a LiDAR query is
-        matched through)."""
-        return np.stack([self.prepare_range(range_image, camera_hfov_deg, camera_yaw_deg + off)
-                         for off in crop_offsets_deg(count, jitter_deg)])
-
-    def prepare_disparity(self, disparity: np.ndarray) -> np.ndarray:
-        """A camera's unscaled disparity (any resolution) to the network input.
-
-        Keep the rows the LiDAR sees (``disparity_rows``), resize without blending holes,
-        then normalise by the median (scale-free, :func:`normalised_disparity`).
-
-        Args:
-            disparity: (H, W) unscaled disparity (inverse depth), 0 / NaN = invalid.
-
-        Returns:
-            (h, w) float32 network input.
+    def prepare_disparity(self, disparity: np.ndarray, camera: CameraModel) -> np.ndarray:
+        """A camera's unscaled disparity (any resolution; 0 / NaN = invalid) to the network
+        input: the band's rows, resized without blending holes, median-normalised
+        (:func:`lc2_core.frame.disparity_input`).
 
         Raises:
             ModelError: not a 2-D image.
@@ -275,24 +261,17 @@ class LC2Model(nn.Module):
         img = np.asarray(disparity, dtype=np.float32)
         if img.ndim != 2:
             raise ModelError(f"prepare_disparity expects an (H, W) image, got {img.shape}")
-        img = np.where(np.isfinite(img) & (img > 0), img, np.float32(0))
-        h = img.shape[0]
-        top = round(self.disparity_rows[0] * h)
-        bottom = max(top + 1, round(self.disparity_rows[1] * h))
-        small = resize_masked(img[top:bottom], *self.input_shape)
-        return normalised_disparity(small, self.depth, already_inverse=True)
+        return disparity_input(img, camera, self.frame, self.depth)
 
 
 def build_model(cfg: ModelConfig | None = None, depth: DepthConfig | None = None, *,
-                name: str | None = None,
-                disparity_rows: tuple[float, float] = (0.0, 1.0)) -> LC2Model:
+                name: str | None = None) -> LC2Model:
     """An untrained model, seeded with ``cfg.seed`` (equal seeds -> equal weights).
 
     Args:
         cfg: model section (variant, pooling, clusters, pca_dim, input size, ...).
         depth: disparity-domain settings; defaults when ``None``.
         name: model name; default ``lc2-<variant>``.
-        disparity_rows: see :class:`LC2Model`.
     """
     cfg = cfg or ModelConfig()
     if cfg.threads > 0:
@@ -300,7 +279,7 @@ def build_model(cfg: ModelConfig | None = None, depth: DepthConfig | None = None
     gen_state = torch.random.get_rng_state()
     torch.manual_seed(cfg.seed)
     try:
-        model = LC2Model(cfg, depth, name=name, disparity_rows=disparity_rows)
+        model = LC2Model(cfg, depth, name=name)
     finally:
         torch.random.set_rng_state(gen_state)
     model.eval()

@@ -2,14 +2,16 @@
 
 A model directory holds exactly::
 
-    config.json        {"format": "lc2-model", "version": 1, "name", "model": {...},
-                        "depth": {...}, "disparity_rows": [top, bottom],
+    config.json        {"format": "lc2-model", "version": 2, "name", "model": {...},
+                        "depth": {...},
                         "weights_file": "model.safetensors", "weights_sha256",
                         "encoders": {"range": {"dim", "sha256"}, "disparity": {...}},
                         "training": {...free-form provenance}}
     model.safetensors  tensors named ``range.<param>`` and ``disparity.<param>``
 
-Nothing is ever unpickled: anything but safetensors is refused.
+Nothing is ever unpickled: anything but safetensors is refused. Version 2 models see the
+camera-defined input frame (``model.input_band_deg``, :mod:`lc2_core.frame`); version 1 saw
+the LiDAR's own rows and is refused with a message saying so.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from lc2_core.io import atomic_open, atomic_write_json
 from lc2_core.model.encoder import LC2Model, build_model, pick_device
 from lc2_core.model.errors import ModelError
 
-__all__ = ["FORMAT", "WEIGHTS_FILE", "default_model_path", "load_model", "model_state",
+__all__ = ["FORMAT", "VERSION", "WEIGHTS_FILE", "default_model_path", "load_model", "model_state",
            "read_model_config", "save_model"]
 
 FORMAT = "lc2-model"
@@ -36,7 +38,8 @@ WEIGHTS_FILE = "model.safetensors"
 # ModelConfig fields that define the architecture and preprocessing (saved with the weights);
 # the rest (weights path, inference path, device, threads) are run-time choices.
 _ARCH_KEYS = ("variant", "pooling", "clusters", "pca_dim", "input_height", "input_width",
-              "tolerance", "seed")
+              "input_band_deg", "tolerance", "seed")
+VERSION = 2
 
 
 def default_model_path() -> Path:
@@ -72,9 +75,8 @@ def save_model(model: LC2Model, directory: str | Path,
         fh.write(data)
     arch = {k: getattr(model.cfg, k) for k in _ARCH_KEYS}
     meta = {
-        "format": FORMAT, "version": 1, "name": model.name, "model": arch,
+        "format": FORMAT, "version": VERSION, "name": model.name, "model": arch,
         "depth": dataclasses.asdict(model.depth),
-        "disparity_rows": list(model.disparity_rows),
         "weights_file": WEIGHTS_FILE,
         "weights_sha256": hashlib.sha256(data).hexdigest(),
         "encoders": {m: {"dim": model.encoder(m).dim,
@@ -101,7 +103,10 @@ def read_model_config(directory: str | Path) -> dict[str, Any]:
         raise ModelError(f"model config {path} is not valid JSON: {exc}") from exc
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ModelError(f"{path} is not an lc2 model config (format must be {FORMAT!r})")
-    if meta.get("version") != 1:
+    if meta.get("version") == 1:
+        raise ModelError(f"{path}: a version-1 model (inputs in the LiDAR's own rows); this "
+                         f"lc2 feeds the camera-defined input frame: retrain it (lc2 train)")
+    if meta.get("version") != VERSION:
         raise ModelError(f"{path}: unsupported model version {meta.get('version')!r}")
     return meta
 
@@ -145,7 +150,6 @@ def load_model(directory: str | Path | None = None, cfg: ModelConfig | None = No
         arch = {k: v for k, v in meta["model"].items() if k in _ARCH_KEYS}
         model_cfg = dataclasses.replace(runtime, **arch)
         depth = DepthConfig(**meta["depth"])
-        rows = tuple(meta.get("disparity_rows", (0.0, 1.0)))
     except (KeyError, TypeError) as exc:
         raise ModelError(f"{directory}/config.json: bad model section: {exc}") from exc
     try:
@@ -153,7 +157,7 @@ def load_model(directory: str | Path | None = None, cfg: ModelConfig | None = No
     except Exception as exc:  # safetensors raises its own error types
         raise ModelError(f"{weights} is not a valid safetensors file: {exc}") from exc
     model = build_model(dataclasses.replace(model_cfg, device="cpu"), depth,
-                        name=meta.get("name") or None, disparity_rows=rows)  # type: ignore[arg-type]
+                        name=meta.get("name") or None)
     for modality in ("range", "disparity"):
         prefix = f"{modality}."
         part = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}

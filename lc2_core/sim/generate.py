@@ -34,6 +34,7 @@ from lc2_core.sim.route import (
     BasePath,
     Samples,
     base_path_from_trajectory,
+    curvy_route,
     loop_route,
     sample_session,
 )
@@ -64,14 +65,17 @@ class World:
 def build_world(cfg: Config) -> World:
     """The town and reference route of a config (deterministic per ``sim.seed``).
 
-    With ``sim.trajectory_file`` the town is sized to the trajectory and carved around it.
+    With ``sim.trajectory_file`` (or ``sim.route_shape`` curvy) the town is sized to that
+    path and carved around it.
 
     Raises:
         SimError: an unusable trajectory file or town size.
     """
     sim = cfg.sim
-    if sim.trajectory_file:
-        base = base_path_from_trajectory(sim.trajectory_file, sim.trajectory_format)
+    if sim.trajectory_file or sim.route_shape == "curvy":
+        base = (base_path_from_trajectory(sim.trajectory_file, sim.trajectory_format)
+                if sim.trajectory_file else
+                curvy_route(sim.route_length_m, _rng(sim.seed, _ROUTE)))
         pitch = (sim.block_min_m + sim.block_max_m) / 2 + sim.street_width_m
         span = base.xy.max(axis=0) - base.xy.min(axis=0) + 120.0
         nx, ny = (max(1, int(np.ceil(v / pitch))) for v in span)

@@ -26,6 +26,7 @@ __all__ = [
     "Samples",
     "SessionPath",
     "base_path_from_trajectory",
+    "curvy_route",
     "loop_route",
     "sample_session",
     "session_path",
@@ -168,6 +169,27 @@ def loop_route(town: Town, length_m: float, rng: np.random.Generator) -> BasePat
     b = np.roll(corners, -1, axis=0) - corners
     keep = np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) > 1e-6  # drop collinear vertices
     return BasePath(_round_corners(corners[keep], 9.0, closed=True), closed=True)
+
+
+def curvy_route(length_m: float, rng: np.random.Generator) -> BasePath:
+    """A random smooth closed route of about ``length_m``: a radius that varies with a few
+    low harmonics of the angle (curves of every radius, no grid), which the town is then
+    carved around (:func:`lc2_core.sim.town.carve`)."""
+    theta = np.linspace(0.0, 2 * np.pi, 4096, endpoint=False)
+    radius = np.ones_like(theta)
+    for k in range(2, 6):
+        radius += rng.uniform(0.0, 0.3 / k) * np.cos(k * theta + rng.uniform(0, 2 * np.pi))
+    xy = np.stack([radius * np.cos(theta), radius * np.sin(theta)], -1)
+    # stretch one axis so the loop is not round, then scale to the length
+    xy[:, 0] *= rng.uniform(1.0, 1.8)
+    perimeter = np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1).sum()
+    xy *= length_m / perimeter
+    cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0),
+                                              axis=1))]
+    s = np.arange(0.0, cum[-1], _STEP)
+    closed = np.vstack([xy, xy[:1]])
+    fine = np.stack([np.interp(s, cum, closed[:, 0]), np.interp(s, cum, closed[:, 1])], -1)
+    return BasePath(fine, closed=True)
 
 
 def base_path_from_trajectory(path: str | Path, fmt: str = "auto") -> BasePath:

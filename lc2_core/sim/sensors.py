@@ -19,7 +19,8 @@ import numpy as np
 
 from lc2_core.config import CameraConfig, SimConfig
 from lc2_core.dataset import CameraModel, beam_directions
-from lc2_core.depth import pinhole_intrinsics
+from lc2_core.errors import SimError
+from lc2_core.frame import camera_from_config
 from lc2_core.sensors import LidarModel
 from lc2_core.sim.raycast import Prims, cast
 
@@ -84,18 +85,15 @@ class CameraRig:
 
 
 def camera_model(cam: CameraConfig, scale: float) -> CameraModel:
-    """The rendered camera: the configured one at ``scale`` (same FoV and extrinsic)."""
-    w = max(8, round(cam.width * scale))
-    h = max(8, round(cam.height * scale))
-    k = pinhole_intrinsics(w, h, cam.hfov_deg)
-    psi = np.radians(cam.yaw_deg)
-    t = np.eye(4)
-    # optical axes in the LiDAR frame: x right, y down, z forward
-    t[:3, 0] = [np.sin(psi), -np.cos(psi), 0.0]
-    t[:3, 1] = [0.0, 0.0, -1.0]
-    t[:3, 2] = [np.cos(psi), np.sin(psi), 0.0]
-    t[:3, 3] = cam.extrinsic_xyz_m
-    return CameraModel(w, h, k, t, float(cam.hfov_deg))
+    """The rendered camera: the configured one at ``scale`` (same FoV and extrinsic).
+
+    Raises:
+        SimError: a pitched or rolled camera (the renderer draws level cameras).
+    """
+    if cam.pitch_deg or cam.roll_deg:
+        raise SimError("the simulator renders level cameras: camera.pitch_deg and "
+                       "camera.roll_deg must be 0")
+    return camera_from_config(cam, scale)
 
 
 def camera_rig(model: CameraModel) -> CameraRig:

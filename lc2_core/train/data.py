@@ -9,7 +9,7 @@ the map, which :func:`lc2_core.train.psi.psi_matrix` turns into the degree of si
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from tqdm import tqdm
@@ -18,31 +18,15 @@ from lc2_core.dataset import CameraModel, Dataset
 from lc2_core.geometry import yaw_of
 from lc2_core.model.encoder import LC2Model, crop_offsets_deg
 from lc2_core.model.errors import TrainError
-from lc2_core.sensors import LidarModel
+from lc2_core.train.augment import random_table, subsample
 
-__all__ = ["Places", "camera_yaw_deg", "disparity_rows", "load_places"]
+__all__ = ["Places", "camera_yaw_deg", "load_places"]
 
 
 def camera_yaw_deg(camera: CameraModel) -> float:
     """Yaw of the camera's viewing direction (optical z) in the LiDAR frame, degrees CCW."""
     fwd = np.asarray(camera.T_lidar_camera, dtype=np.float64)[:3, 2]
     return float(np.degrees(np.arctan2(fwd[1], fwd[0])))
-
-
-def disparity_rows(camera: CameraModel, lidar: LidarModel) -> tuple[float, float]:
-    """(top, bottom) fractions of the camera image inside the LiDAR's vertical FoV.
-
-    For a camera looking along the horizon: row ``v = cy - fy tan(elevation)``; outside the
-    LiDAR's elevations the range image has nothing to match, so those rows are cut.
-    """
-    k = np.asarray(camera.K, dtype=np.float64)
-    fy, cy = k[1, 1], k[1, 2]
-    pitch = np.arcsin(np.clip(np.asarray(camera.T_lidar_camera)[2, 2], -1, 1))
-    top = cy - fy * np.tan(np.radians(lidar.fov_up_deg) - pitch)
-    bottom = cy - fy * np.tan(np.radians(lidar.fov_down_deg) - pitch)
-    t = float(np.clip(top / camera.height, 0.0, 1.0))
-    b = float(np.clip(bottom / camera.height, 0.0, 1.0))
-    return (t, b) if b > t else (0.0, 1.0)
 
 
 @dataclass
@@ -55,8 +39,12 @@ class Places:
         cam_xy, cam_yaw: camera ground-truth position (P, 2) and viewing heading (P,), rad.
         lidar_xy, lidar_yaw: LiDAR ground-truth position (P, 2) and heading (P,), rad.
         disparity: (P, h, w) float16 network inputs of the camera views.
-        ranges: (P, C, h, w) float16 network inputs of the range crops at ``crop_yaw_deg``
-            (relative to the camera yaw; crop 0 is the simultaneous one).
+        variants: (P, V, C, h, w) float16 network inputs of the range crops at
+            ``crop_yaw_deg`` (relative to the camera yaw; crop 0 is the simultaneous one),
+            for V sensors (variant 0 = the dataset's own LiDAR, the others drawn by
+            :func:`lc2_core.train.augment.random_table`).
+        ranges: (P, C, h, w) the variant in use per place (:meth:`draw_sensors`; the
+            dataset's own LiDAR until then).
         crop_yaw_deg: (C,) crop yaw offsets.
         camera_yaw_deg: the camera's yaw in the LiDAR frame; hfov_deg: its FoV.
     """
@@ -69,13 +57,28 @@ class Places:
     lidar_xy: np.ndarray
     lidar_yaw: np.ndarray
     disparity: np.ndarray
-    ranges: np.ndarray
+    variants: np.ndarray
     crop_yaw_deg: np.ndarray
     camera_yaw_deg: float
     hfov_deg: float
+    ranges: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.ranges = self.variants[:, 0]
 
     def __len__(self) -> int:
         return int(self.image.shape[0])
+
+    def draw_sensors(self, rng: np.random.Generator) -> None:
+        """Use one sensor variant per place, drawn at random (one epoch's range inputs)."""
+        v = self.variants.shape[1]
+        if v > 1:
+            pick = rng.integers(v, size=len(self))
+            self.ranges = self.variants[np.arange(len(self)), pick]
+
+    def own_sensor(self) -> None:
+        """Use the dataset's own LiDAR for every place (evaluation)."""
+        self.ranges = self.variants[:, 0]
 
     def range_view_yaw(self, place: np.ndarray, crop: np.ndarray) -> np.ndarray:
         """Map heading (rad) of range crop ``crop`` of each ``place``."""
@@ -85,7 +88,8 @@ class Places:
 
 def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int = 1,
                 jitter_deg: float = 0.0, max_x_m: float = 0.0, min_x_m: float | None = None,
-                max_places: int = 0, progress: bool = True) -> Places:
+                max_places: int = 0, sensor_variants: int = 1, seed: int = 0,
+                progress: bool = True) -> Places:
     """Read every place of ``sessions`` and prepare its network inputs.
 
     Args:
@@ -97,6 +101,8 @@ def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int
         max_x_m: keep places whose camera x is below this (0 = all); ``min_x_m`` keeps
             those at or above it (the complementary hold-out).
         max_places: at most this many places per session, evenly spaced (0 = all).
+        sensor_variants: range inputs per place (see :class:`Places`); the drawn sensors
+            are seeded by ``seed``.
         progress: show a progress bar.
 
     Raises:
@@ -107,7 +113,8 @@ def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int
     offsets = crop_offsets_deg(crops, jitter_deg)
     cols: dict[str, list[np.ndarray]] = {k: [] for k in (
         "session", "image", "scan", "cam_xy", "cam_yaw", "lidar_xy", "lidar_yaw",
-        "disparity", "ranges")}
+        "disparity", "variants")}
+    rng = np.random.default_rng(seed)
     for name in sessions:
         s = ds.session(name)
         cam = s.camera_gt.poses
@@ -120,11 +127,16 @@ def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int
         idx = np.flatnonzero(keep)
         if max_places and idx.size > max_places:
             idx = idx[np.linspace(0, idx.size - 1, max_places).round().astype(int)]
-        disp, rng = [], []
+        disp, ranges = [], []
         for i in tqdm(idx, desc=f"prepare {name}", disable=not progress, leave=False):
-            disp.append(model.prepare_disparity(np.asarray(s.disparity[i])))
+            disp.append(model.prepare_disparity(np.asarray(s.disparity[i]), ds.camera))
             pano = np.asarray(s.range_images[s.image_scan_index[i]], dtype=np.float32)
-            rng.append(model.prepare_range_crops(pano, hfov, cam_yaw0, crops, jitter_deg))
+            views = [model.prepare_range_crops(pano, ds.lidar, ds.camera, crops, jitter_deg)]
+            for _ in range(sensor_variants - 1):
+                sub, lidar = subsample(pano, ds.lidar, random_table(rng))
+                views.append(model.prepare_range_crops(sub, lidar, ds.camera, crops,
+                                                       jitter_deg))
+            ranges.append(views)
         h, w = model.input_shape
         cols["session"].append(np.full(idx.size, name, dtype=object).astype(str))
         cols["image"].append(idx)
@@ -136,7 +148,8 @@ def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int
         cols["lidar_xy"].append(lid[idx, :2, 3])
         cols["lidar_yaw"].append(yaw_of(lid[idx]))
         cols["disparity"].append(np.asarray(disp, dtype=np.float16).reshape(-1, h, w))
-        cols["ranges"].append(np.asarray(rng, dtype=np.float16).reshape(-1, offsets.size, h, w))
+        cols["variants"].append(np.asarray(ranges, dtype=np.float16).reshape(
+            -1, sensor_variants, offsets.size, h, w))
     out = {k: np.concatenate(v) for k, v in cols.items()}
     if out["image"].size == 0:
         raise TrainError(f"no places in sessions {sessions} (max_x_m={max_x_m})")

@@ -45,14 +45,14 @@ from lc2_core.io import atomic_open, atomic_write_json
 from lc2_core.model.encoder import Encoder, LC2Model, build_model
 from lc2_core.model.errors import TrainError
 from lc2_core.model.io import save_model
-from lc2_core.train.data import Places, disparity_rows, load_places
+from lc2_core.train.data import Places, load_places
 from lc2_core.train.kmeans import kmeans
 from lc2_core.train.losses import contrastive_loss, triplet_loss
 from lc2_core.train.psi import psi_matrix
 
-__all__ = ["TrainResult", "Triplet", "aligned_crop", "cosine_lr", "fit_whitening",
-           "init_netvlad", "mine_triplets", "phase1_loss", "phase1_views", "phase2_loss",
-           "train"]
+__all__ = ["TrainResult", "Triplet", "aligned_crop", "cosine_lr", "finetune_config",
+           "fit_whitening", "init_netvlad", "mine_triplets", "phase1_loss", "phase1_views",
+           "phase2_loss", "train"]
 
 log = logging.getLogger(__name__)
 CHECKPOINT = "checkpoint"
@@ -452,9 +452,32 @@ def cosine_lr(base: float, final: float, step: int, total: int) -> float:
     return base * (final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * frac)))
 
 
+def finetune_config(cfg: Config, start: LC2Model) -> Config:
+    """``cfg`` with the architecture of ``start`` (variant, input size and band, depth
+    domain, clusters, whitening size): a fine-tune keeps the model's own geometry."""
+    arch = {k: getattr(start.cfg, k) for k in ("variant", "pooling", "clusters", "pca_dim",
+                                               "input_height", "input_width",
+                                               "input_band_deg")}
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **arch),
+                               depth=start.depth)
+
+
+def _start_from(phase1: LC2Model, start: LC2Model) -> None:
+    """Copy ``start``'s backbones and pooling into the phase-1 model (its whitening is
+    refitted at the end; a NetVLAD model cannot seed the GeM phase)."""
+    for modality in ("range", "disparity"):
+        src = {k: v for k, v in start.encoder(modality).state_dict().items()
+               if not k.startswith("whiten.")}
+        try:
+            phase1.encoder(modality).load_state_dict(src, strict=True)
+        except RuntimeError as exc:
+            raise TrainError(f"--finetune: the start model's {modality} encoder does not fit "
+                             f"the phase-1 architecture (GeM pooling): {exc}") from exc
+
+
 def train(data: str | Path | Dataset, cfg: Config, out_dir: str | Path, *,
-          resume: bool = False, progress: bool = True,
-          command: str = "") -> TrainResult:
+          resume: bool = False, progress: bool = True, command: str = "",
+          start: LC2Model | None = None) -> TrainResult:
     """Train both encoders on a dataset folder and write the model to ``out_dir``.
 
     Args:
@@ -465,6 +488,8 @@ def train(data: str | Path | Dataset, cfg: Config, out_dir: str | Path, *,
         resume: continue from ``out_dir/checkpoint`` after its last finished epoch.
         progress: tqdm bars (loss, rate, ETA).
         command: the command line, recorded in the model's provenance.
+        start: fine-tune: phase 1 starts from this model's weights (use
+            :func:`finetune_config` for ``cfg``) instead of random ones.
 
     Returns:
         The :class:`TrainResult`.
@@ -480,13 +505,15 @@ def train(data: str | Path | Dataset, cfg: Config, out_dir: str | Path, *,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sessions = list(t.sessions) or ds.sessions
-    rows = disparity_rows(ds.camera, ds.lidar)
     p1_cfg = dataclasses.replace(cfg.model, pooling="gem", pca_dim=0, seed=t.seed,
                                  device="cpu")
     p2_cfg = dataclasses.replace(p1_cfg, pooling="netvlad")
-    phase1 = build_model(p1_cfg, cfg.depth, disparity_rows=rows)
+    phase1 = build_model(p1_cfg, cfg.depth)
+    if start is not None:
+        _start_from(phase1, start)
     places = load_places(ds, sessions, phase1, crops=t.fov_crops, max_x_m=t.max_x_m,
-                         max_places=t.max_places, progress=progress)
+                         max_places=t.max_places, sensor_variants=t.sensor_variants,
+                         seed=t.seed, progress=progress)
     log.info("training on %d places of %s", len(places), ", ".join(sessions))
     metrics = _Log(out / "metrics.jsonl")
     ck = _load_checkpoint(out) if resume else None
@@ -509,6 +536,7 @@ def train(data: str | Path | Dataset, cfg: Config, out_dir: str | Path, *,
         for epoch in range(start_epoch, t.phase1_epochs):
             rng = np.random.default_rng([t.seed, 1, epoch])
             torch.manual_seed(t.seed * 1000 + epoch)
+            places.draw_sensors(rng)
             phase1.train()
             losses = []
             bar = tqdm(range(steps), desc=f"phase 1 epoch {epoch + 1}/{t.phase1_epochs}",
@@ -531,6 +559,7 @@ def train(data: str | Path | Dataset, cfg: Config, out_dir: str | Path, *,
             metrics.write(phase=1, epoch=epoch, epoch_loss=final["phase1_loss"])
             _save_checkpoint(out, phase1, opt1, {"phase": 1, "epoch": epoch + 1})
         start_epoch = 0
+    places.own_sensor()
     phase1.eval()
     if start_phase == 1:
         final["phase1_train_recall_3d2d_top1"] = _train_recall(
@@ -542,7 +571,7 @@ def train(data: str | Path | Dataset, cfg: Config, out_dir: str | Path, *,
 
     # ---- phase 2 (NetVLAD); with model.pooling 'gem' the phase-1 model is the result
     netvlad = cfg.model.pooling == "netvlad"
-    model = build_model(p2_cfg if netvlad else p1_cfg, cfg.depth, disparity_rows=rows)
+    model = build_model(p2_cfg if netvlad else p1_cfg, cfg.depth)
     if not netvlad:
         model.load_state_dict(phase1.state_dict())
     opt2 = torch.optim.Adam(model.parameters(), lr=t.phase2_lr, weight_decay=t.weight_decay)
@@ -554,6 +583,7 @@ def train(data: str | Path | Dataset, cfg: Config, out_dir: str | Path, *,
         for epoch in range(start_epoch, t.phase2_epochs):
             rng = np.random.default_rng([t.seed, 2, epoch + 1])
             torch.manual_seed(t.seed * 1000 + 500 + epoch)
+            places.draw_sensors(rng)
             r_desc = _range_descriptors(model.range_encoder, places)
             d_desc = _descriptors(model.disparity_encoder, places.disparity)
             recall = _train_recall(r_desc, d_desc, places, t.negative_m)
@@ -583,6 +613,7 @@ def train(data: str | Path | Dataset, cfg: Config, out_dir: str | Path, *,
             final["phase2_loss"] = float(np.mean(losses))
             metrics.write(phase=2, epoch=epoch, epoch_loss=final["phase2_loss"])
             _save_checkpoint(out, model, opt2, {"phase": 2, "epoch": epoch + 1})
+    places.own_sensor()
     model.eval()
     r_desc = _range_descriptors(model.range_encoder, places)
     d_desc = _descriptors(model.disparity_encoder, places.disparity)

@@ -103,14 +103,17 @@ def _tiny_database(model_dir: Path, path: Path, n: int, *, seed: int = 0,
     """``n`` entries of random disparity through the tiny model's disparity encoder,
     geotags every ``spacing_m`` along x at y = ``y_m``, heading 0 (optionally with
     registration structure)."""
-    from lc2_core.config import ModelConfig
+    from lc2_core.config import CameraConfig, ModelConfig
     from lc2_core.database import EncoderInfo, PartData, create_database
+    from lc2_core.frame import camera_from_config
     from lc2_core.model import load_model
 
     model = load_model(model_dir, ModelConfig(inference="eager"))
     rng = np.random.default_rng(seed)
     disp = rng.uniform(0.05, 1.0, (n, 48, 64)).astype(np.float32)
-    desc = model.disparity_encoder.encode(np.stack([model.prepare_disparity(d) for d in disp]))
+    cam = camera_from_config(CameraConfig())
+    desc = model.disparity_encoder.encode(np.stack([model.prepare_disparity(d, cam)
+                                                    for d in disp]))
     geo = np.full((n, 8), np.nan)
     geo[:, 0] = np.arange(float(n))
     geo[:, 4] = np.arange(float(n)) * spacing_m

@@ -65,10 +65,10 @@ def test_encoder_node_descriptors_equal_the_core(ros: Any, tiny_model_dir: Path)
     np.testing.assert_allclose(image_to_array(msg), ref, atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(ref, axis=1), 1.0, atol=1e-5)
     # row k is the crop at the camera yaw + 0, 5, -5, 180, 185, 175 deg
-    model, cam = stage.model, Config().camera
+    model = stage.model
     for k, off in enumerate((0.0, 5.0, -5.0, 180.0, 185.0, 175.0)):
-        one = model.range_encoder.encode(model.prepare_range(img, cam.hfov_deg,
-                                                             cam.yaw_deg + off)[None])[0]
+        one = model.range_encoder.encode(model.prepare_range(img, stage.lidar, stage.camera,
+                                                             off)[None])[0]
         np.testing.assert_allclose(ref[k], one, atol=1e-6)
     assert np.abs(ref[0] - ref[3]).max() > 1e-3
 

@@ -4,6 +4,7 @@ here), SGBM stereo, and append."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from pathlib import Path
@@ -12,8 +13,15 @@ import cv2
 import numpy as np
 import pytest
 
-from lc2_core.config import Config, ModelConfig
-from lc2_core.database import EncoderMismatchError, load_database, search, verify_database
+from lc2_core.config import CameraConfig, Config, ModelConfig
+from lc2_core.database import (
+    CameraMismatchError,
+    EncoderMismatchError,
+    check_camera,
+    load_database,
+    search,
+    verify_database,
+)
 from lc2_core.database.build import append_source, build_database, to_disparity
 from lc2_core.database.depth_plugin import DepthPlugin
 from lc2_core.database.errors import DepthPluginError, SourceError
@@ -26,14 +34,20 @@ from lc2_core.database.sources import (
     read_geotag_csv,
 )
 from lc2_core.database.stereo import sgbm_disparity
+from lc2_core.frame import camera_from_config
 from lc2_core.geodesy import geodetic_to_enu
+from lc2_core.sensors import preset
 
 ORIGIN = (36.37, 127.36, 60.0)
 CFG = Config()
 
 
+# the camera of the test datasets (conftest: 64 x 48, 90 deg, looking along the LiDAR's x)
+DS_CAM = camera_from_config(CameraConfig(width=64, height=48, hfov_deg=90.0))
+
+
 def _query(model, disparity: np.ndarray) -> np.ndarray:
-    return model.disparity_encoder.encode(model.prepare_disparity(disparity)[None])
+    return model.disparity_encoder.encode(model.prepare_disparity(disparity, DS_CAM)[None])
 
 
 def test_db_build_from_dataset_session_and_append(tmp_path: Path, model, make_dataset) -> None:
@@ -61,6 +75,15 @@ def test_db_build_from_dataset_session_and_append(tmp_path: Path, model, make_da
     part = json.loads((tmp_path / "db" / "manifest.json").read_text())["parts"][0]
     assert part["structure"]["camera_height_m"] == CFG.registration.camera_height_m
     np.testing.assert_allclose(part["structure"]["K"], cam.K)
+    # the input geometry is recorded, and range queries for another camera are refused
+    np.testing.assert_allclose(part["camera"]["K"], cam.K)
+    assert (part["camera"]["width"], part["camera"]["height"]) == (64, 48)
+    check_camera(db, DS_CAM)
+    check_camera(db, camera_from_config(CameraConfig(width=640, height=480)))  # same, 10x
+    with pytest.raises(CameraMismatchError, match="intrinsics"):
+        check_camera(db, camera_from_config(CameraConfig(width=64, height=48, hfov_deg=60.0)))
+    with pytest.raises(CameraMismatchError, match=r"mounted 90\.0 deg away"):
+        check_camera(db, camera_from_config(CameraConfig(width=64, height=48, yaw_deg=90.0)))
     db = load_database(tmp_path / "db", encoder=model)
     db, _ = append_source(tmp_path / "db", DatasetSource(tmp_path / "ds", "day3"), model, CFG,
                           progress=False)
@@ -363,8 +386,10 @@ def test_db_query_files_range_and_disparity(tmp_path: Path, model) -> None:
     (tmp_path / "q" / "notes.txt").write_text("ignored")
     files = query_files([tmp_path / "q"])
     assert [f.name for f in files] == ["scan.npy"]
-    got = describe_files(model, files, CFG, kind="range", hfov_deg=90.0, yaw_deg=30.0)
-    want = model.range_encoder.encode(model.prepare_range(pano, 90.0, 30.0)[None])
+    cfg = dataclasses.replace(CFG, sensor=dataclasses.replace(CFG.sensor, preset="vlp-16"))
+    got = describe_files(model, files, cfg, kind="range", yaw_deg=30.0)
+    want = model.range_encoder.encode(model.prepare_range(
+        pano, preset("vlp-16"), camera_from_config(CFG.camera), 30.0)[None])
     np.testing.assert_allclose(got, want, atol=1e-6)
     assert got.shape == (1, model.range_encoder.dim)
     disp = describe_files(model, files, CFG, kind="disparity")

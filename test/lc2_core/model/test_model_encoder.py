@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from lc2_core.config import ModelConfig
+from lc2_core.config import CameraConfig, ModelConfig
+from lc2_core.frame import camera_from_config
 from lc2_core.model import (
     ModelError,
     build_model,
@@ -22,6 +23,7 @@ from lc2_core.model import (
 from lc2_core.model.backbone import conv_flops
 from lc2_core.model.inference import descriptor_error, run_path, select_path
 from lc2_core.model.pooling import GeM, NetVLAD
+from lc2_core.sensors import LidarModel, preset
 
 SMALL = ModelConfig(input_height=16, input_width=32, clusters=4, pca_dim=16, seed=3)
 
@@ -88,44 +90,46 @@ def test_netvlad_hard_assignment_matches_hand_computed() -> None:
     np.testing.assert_allclose(out, expect, atol=1e-5)
 
 
-def test_prepare_range_crops_camera_fov() -> None:
+CAM = camera_from_config(CameraConfig(width=64, height=48, extrinsic_xyz_m=[0.0, 0.0, 0.0]))
+LIDAR = LidarModel.from_table("test", np.linspace(22.0, -22.0, 16), 256, 100.0)
+
+
+def test_prepare_range_crops_camera_view() -> None:
+    """Crops turn the camera's view: a near patch straight ahead is seen ahead, not behind."""
     model = build_model(ModelConfig(input_height=8, input_width=16))
-    pano = np.full((8, 64), 10.0, dtype=np.float32)
-    pano[:, 24:40] = 5.0  # the 90 deg straight ahead (centre column 32) is nearer
-    ahead = model.prepare_range(pano, 90.0, 0.0)
-    behind = model.prepare_range(pano, 90.0, 180.0)
+    pano = np.full((16, 256), 10.0, dtype=np.float32)
+    pano[:, 120:136] = 5.0  # around the centre column (straight ahead) is nearer
+    ahead = model.prepare_range(pano, LIDAR, CAM, 0.0)
+    behind = model.prepare_range(pano, LIDAR, CAM, 180.0)
     assert ahead.shape == (8, 16) and ahead.dtype == np.float32
-    np.testing.assert_allclose(ahead, 1 / model.depth.clip)  # uniform: disparity = median
-    np.testing.assert_allclose(behind, 1 / model.depth.clip)
-    half = model.prepare_range(pano, 90.0, 45.0)  # half near (5 m), half far (10 m)
-    assert half.max() > half.min()
-    pano[:, :] = 0.0
-    assert not model.prepare_range(pano, 90.0, 0.0).any()
+    assert ahead[:, 7:9].mean() > 1.5 * behind[:, 7:9].mean()
+    np.testing.assert_allclose(behind[:, 7:9], behind[:, 7:9].mean(), rtol=0.05)
+    assert not model.prepare_range(np.zeros_like(pano), LIDAR, CAM, 0.0).any()
 
 
 def test_crop_offsets_with_jitter() -> None:
     np.testing.assert_allclose(crop_offsets_deg(2), [0.0, 180.0])
     np.testing.assert_allclose(crop_offsets_deg(2, 5.0), [0.0, 5.0, -5.0, 180.0, 185.0, 175.0])
     model = build_model(ModelConfig(input_height=8, input_width=16))
-    pano = np.random.default_rng(0).uniform(2.0, 30.0, (8, 256)).astype(np.float32)
-    crops = model.prepare_range_crops(pano, 90.0, 0.0, 2, 5.0)
+    pano = np.random.default_rng(0).uniform(2.0, 30.0, (16, 256)).astype(np.float32)
+    crops = model.prepare_range_crops(pano, LIDAR, CAM, 2, 5.0)
     assert crops.shape == (6, 8, 16)
     # each crop is the single crop at its yaw; crop 0 stays at the camera yaw
     for k, yaw in enumerate([0.0, 5.0, -5.0, 180.0, 185.0, 175.0]):
-        np.testing.assert_array_equal(crops[k], model.prepare_range(pano, 90.0, yaw))
+        np.testing.assert_array_equal(crops[k], model.prepare_range(pano, LIDAR, CAM, yaw))
     assert not np.array_equal(crops[1], crops[0])
 
 
 def test_prepare_disparity_is_scale_free_and_resizes() -> None:
     model = build_model(ModelConfig(input_height=8, input_width=16))
     disp = np.random.default_rng(1).random((40, 50)).astype(np.float32) + 0.1
-    a = model.prepare_disparity(disp)
-    b = model.prepare_disparity(disp * 7.5)
+    a = model.prepare_disparity(disp, CAM)
+    b = model.prepare_disparity(disp * 7.5, CAM)
     assert a.shape == (8, 16)
     np.testing.assert_allclose(a, b, atol=1e-6)
     assert a.min() >= 0.0 and a.max() <= 1.0
     with pytest.raises(ModelError, match="prepare_disparity expects"):
-        model.prepare_disparity(disp[None])
+        model.prepare_disparity(disp[None], CAM)
 
 
 def test_encode_rejects_bad_input() -> None:
@@ -206,7 +210,7 @@ def test_shipped_model_loads_and_encodes() -> None:
     assert model.name == "lc2-light" and model.input_shape == (32, 128)
     assert model.range_encoder.weights_sha256 == meta["encoders"]["range"]["sha256"]
     pano = np.full((64, 1024), 12.0, dtype=np.float32)
-    x = model.prepare_range(pano, 90.0, 0.0)
+    x = model.prepare_range(pano, preset("os1-64"), CAM)
     d = model.range_encoder.encode(x[None])
     assert d.shape == (1, meta["encoders"]["range"]["dim"])
     np.testing.assert_allclose(np.linalg.norm(d), 1.0, atol=1e-5)

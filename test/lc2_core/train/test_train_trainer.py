@@ -15,7 +15,7 @@ from lc2_core.cli.main import main as cli_main
 from lc2_core.config import Config, ModelConfig, TrainConfig
 from lc2_core.dataset import open_dataset
 from lc2_core.model import build_model, load_model
-from lc2_core.train.data import disparity_rows, load_places
+from lc2_core.train.data import load_places
 from lc2_core.train.trainer import (
     cosine_lr,
     init_netvlad,
@@ -46,7 +46,7 @@ def _one_thread():
 def _places(town: Path, pooling: str = "gem"):
     ds = open_dataset(town)
     cfg = dataclasses.replace(TINY.model, pooling=pooling, pca_dim=0)
-    model = build_model(cfg, disparity_rows=disparity_rows(ds.camera, ds.lidar))
+    model = build_model(cfg)
     return ds, model, load_places(ds, ds.sessions, model, crops=4, progress=False)
 
 
@@ -59,6 +59,23 @@ def test_places_and_crop_geometry(tiny_town: Path) -> None:
     yaw = places.range_view_yaw(np.arange(3), np.zeros(3, dtype=int))
     np.testing.assert_allclose(yaw, places.cam_yaw[:3], atol=1e-9)
     assert float(places.ranges.max()) <= 1.0 and float(places.ranges.min()) >= 0.0
+
+
+def test_sensor_variants_are_drawn_per_place(tiny_town: Path) -> None:
+    ds = open_dataset(tiny_town)
+    model = build_model(dataclasses.replace(TINY.model, pooling="gem", pca_dim=0))
+    places = load_places(ds, ds.sessions, model, crops=2, sensor_variants=3, seed=1,
+                         progress=False)
+    assert places.variants.shape == (72, 3, 2, 16, 32)
+    np.testing.assert_array_equal(places.ranges, places.variants[:, 0])
+    # drawn sensors see fewer pixels than the dataset's own (a subset of its rows)
+    own = (places.variants[:, 0] > 0).mean()
+    drawn = (places.variants[:, 1:] > 0).mean()
+    assert drawn < own
+    places.draw_sensors(np.random.default_rng(0))
+    assert not np.array_equal(places.ranges, places.variants[:, 0])
+    places.own_sensor()
+    np.testing.assert_array_equal(places.ranges, places.variants[:, 0])
 
 
 def test_phase1_steps_lower_the_loss(tiny_town: Path) -> None:
@@ -83,8 +100,7 @@ def test_phase1_steps_lower_the_loss(tiny_town: Path) -> None:
 
 def test_phase2_triplet_steps_lower_the_loss(tiny_town: Path) -> None:
     _, p1, places = _places(tiny_town)
-    model = build_model(dataclasses.replace(TINY.model, pca_dim=0),
-                        disparity_rows=p1.disparity_rows)
+    model = build_model(dataclasses.replace(TINY.model, pca_dim=0))
     init_netvlad(model, p1, places, TINY)
     with torch.no_grad():
         flat = places.ranges.reshape(-1, 16, 32).astype(np.float32)
@@ -204,3 +220,54 @@ def test_phase1_lr_schedule_is_applied_per_step(tiny_town: Path, tmp_path: Path)
     assert len(lrs) == 4  # 2 epochs x 2 steps
     assert lrs[0] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(1e-4)
     assert all(a > b for a, b in itertools.pairwise(lrs))
+
+
+def _fixed_loss(model, ds) -> float:
+    """Phase-1 loss of ``model`` on fixed batches of every place (same views each call)."""
+    places = load_places(ds, ds.sessions, model, crops=4, progress=False)
+    neigh = [np.flatnonzero(np.linalg.norm(places.cam_xy - p, axis=1) < 6.0)
+             for p in places.cam_xy]
+    rng = np.random.default_rng(0)
+    with torch.no_grad():
+        return float(np.mean([float(phase1_loss(model, places,
+                                                phase1_views(places, neigh, 24, rng), TINY,
+                                                np.random.default_rng(1)))
+                              for _ in range(5)]))
+
+
+def test_finetune_starts_from_the_model_and_lowers_the_loss(tiny_town: Path,
+                                                            tmp_path: Path) -> None:
+    from lc2_core.train.trainer import finetune_config
+
+    cfg = dataclasses.replace(
+        TINY, model=dataclasses.replace(TINY.model, pooling="gem", pca_dim=16),
+        train=dataclasses.replace(TINY.train, phase1_epochs=4, steps_per_epoch=3,
+                                  phase1_lr=3e-3))
+    base = train(tiny_town, cfg, tmp_path / "base", progress=False).model
+    # the fine-tune's input geometry comes from the start model, whatever cfg says
+    other = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, input_width=64))
+    tuned_cfg = finetune_config(other, base)
+    assert tuned_cfg.model.input_width == 32 and tuned_cfg.model.pca_dim == 16
+    # no step: the fine-tune's phase-1 model is the start model's backbone and pooling
+    train(tiny_town, dataclasses.replace(tuned_cfg, train=dataclasses.replace(
+        tuned_cfg.train, phase1_epochs=0)), tmp_path / "zero", progress=False, start=base)
+    zero = load_model(tmp_path / "zero" / "phase1").range_encoder.state_dict()
+    for key, value in base.range_encoder.state_dict().items():
+        if not key.startswith("whiten."):
+            assert torch.equal(zero[key], value), key
+    # 18 steps from it lower the loss on fixed batches of its data
+    train(tiny_town, dataclasses.replace(tuned_cfg, train=dataclasses.replace(
+        tuned_cfg.train, phase1_epochs=6, seed=5)), tmp_path / "tuned", progress=False,
+        start=base)
+    ds = open_dataset(tiny_town)
+    before = _fixed_loss(load_model(tmp_path / "base" / "phase1"), ds)
+    after = _fixed_loss(load_model(tmp_path / "tuned" / "phase1"), ds)
+    assert after < 0.9 * before, (before, after)
+
+
+def test_train_cli_model_needs_finetune(tiny_town: Path, tmp_path: Path, capsys) -> None:
+    from lc2_core.cli.main import main
+
+    assert main(["train", "--data", str(tiny_town), "--out", str(tmp_path / "x"),
+                 "--model", str(tmp_path / "nope")]) != 0
+    assert "--model is only used with --finetune" in capsys.readouterr().err

@@ -1,0 +1,154 @@
+"""The generalisation matrix: one model, many towns, LiDARs and routes.
+
+Each dataset folder (a town seed, a LiDAR, a route; e.g. ``lc2 sim`` outputs or imported
+recordings) gives one row per query session: 3D-2D top-1 and top-1 % against the database
+session (:func:`lc2_core.evaluation.benchmark.run_benchmark`, the relocalization setting),
+with what the row ran on (sensor, beams, town seed, route) read from the dataset itself.
+:func:`matrix_markdown` prints the README's table; :func:`plot_matrix` the PNG.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lc2_core.dataset import Dataset
+from lc2_core.evaluation.benchmark import run_benchmark
+from lc2_core.model.encoder import LC2Model
+from lc2_core.model.errors import EvaluationError
+
+__all__ = ["MatrixRow", "matrix_json", "matrix_markdown", "plot_matrix", "run_matrix"]
+
+
+@dataclass(frozen=True)
+class MatrixRow:
+    """One dataset and query session.
+
+    Attributes:
+        dataset: folder name; sensor: LiDAR name; beams: its beam count; fov_deg: its
+            (top, bottom) vertical FoV; seed: the simulator's town seed (-1 when unknown);
+            route: ``grid`` (the simulator's street loop), ``curvy`` (its non-grid route,
+            ``sim.route_shape``), the trajectory file's name, or ``recorded`` for data not
+            from the simulator.
+        db_session, query_session: the sessions.
+        top1, top1pct: 3D-2D recall@1 and @1 % at ``threshold_m``; n_queries: queries.
+    """
+
+    dataset: str
+    sensor: str
+    beams: int
+    fov_deg: tuple[float, float]
+    seed: int
+    route: str
+    db_session: str
+    query_session: str
+    threshold_m: float
+    top1: float
+    top1pct: float
+    n_queries: int
+
+
+def _provenance(ds: Dataset) -> tuple[int, str]:
+    """(town seed, route) from ``dataset.json``'s generator block."""
+    gen = ds.info.get("generator") or {}
+    sim = gen.get("sim") if isinstance(gen, dict) else None
+    if not isinstance(sim, dict):
+        return -1, "recorded"
+    trajectory = str(sim.get("trajectory_file") or "")
+    shape = "curvy" if sim.get("route_shape") == "curvy" else "grid"
+    route = Path(trajectory).name if trajectory else shape
+    return int(sim.get("seed", -1)), route
+
+
+def run_matrix(datasets: list[Dataset], model: LC2Model, *, db_session: str = "",
+               query_sessions: list[str] | None = None, threshold_m: float = 25.0,
+               crops: int = 2, jitter_deg: float = 0.0, batch_size: int = 32,
+               progress: bool = True) -> list[MatrixRow]:
+    """3D-2D top-1 / top-1 % of ``model`` on every dataset and query session.
+
+    Args:
+        datasets: opened dataset folders.
+        model: the encoders.
+        db_session: database session; '' = each dataset's own ``database_session``.
+        query_sessions: query sessions; None = every other session of each dataset.
+        threshold_m: ground-truth radius.
+        crops, jitter_deg, batch_size: as :func:`run_benchmark`.
+        progress: progress bars.
+
+    Raises:
+        EvaluationError: no datasets, or a dataset without a query session.
+    """
+    if not datasets:
+        raise EvaluationError("the matrix needs at least one dataset")
+    rows = []
+    for ds in datasets:
+        db = db_session or str(ds.info.get("database_session") or ds.sessions[0])
+        queries = [q for q in (query_sessions or ds.sessions) if q != db]
+        if not queries:
+            raise EvaluationError(f"{ds.path}: no query session besides the database {db!r}")
+        seed, route = _provenance(ds)
+        for q in queries:
+            bench = run_benchmark(ds, model, db, q, thresholds_m=[threshold_m],
+                                  batch_size=batch_size, crops=crops, jitter_deg=jitter_deg,
+                                  scancontext=False, progress=progress)
+            res = bench.results[float(threshold_m)]["3D-2D"]
+            rows.append(MatrixRow(Path(ds.path).name, ds.lidar.name, ds.lidar.beams,
+                                  (round(ds.lidar.fov_up_deg, 2),
+                                   round(ds.lidar.fov_down_deg, 2)),
+                                  seed, route, db, q, float(threshold_m), res.top1,
+                                  res.top1pct, res.n_queries))
+    return rows
+
+
+def matrix_json(rows: list[MatrixRow], model: LC2Model) -> dict[str, Any]:
+    """The JSON document: the model's name and encoder digests, then the rows."""
+    return {"model": model.name,
+            "model_sha256": {m: model.encoder(m).weights_sha256[:16]
+                             for m in ("range", "disparity")},
+            "rows": [asdict(r) for r in rows]}
+
+
+def matrix_markdown(rows: list[MatrixRow], model: LC2Model) -> str:
+    """The matrix as a Markdown table, naming the model it ran."""
+    sha = model.range_encoder.weights_sha256[:12]
+    lines = [f"3D-2D at {rows[0].threshold_m:g} m, model `{model.name}` (range encoder "
+             f"{sha}...)", "",
+             "| dataset | LiDAR | beams | vertical FoV | town seed | route | database -> "
+             "queries | top-1 | top-1 % | queries |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r.dataset} | {r.sensor} | {r.beams} | {r.fov_deg[0]:+.1f} / "
+                     f"{r.fov_deg[1]:+.1f} | {r.seed if r.seed >= 0 else '-'} | {r.route} | "
+                     f"{r.db_session} -> {r.query_session} | {r.top1:.3f} | {r.top1pct:.3f} "
+                     f"| {r.n_queries} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_matrix(rows: list[MatrixRow], path: str | Path, title: str) -> Path:
+    """Top-1 and top-1 % of every row as grouped bars, one PNG (written atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from lc2_core.io import atomic_open
+
+    labels = [f"{r.dataset}\n{r.sensor} {r.query_session}" for r in rows]
+    x = np.arange(len(rows))
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(rows) + 2), 4.2))
+    ax.bar(x - 0.2, [r.top1 for r in rows], 0.4, label="top-1")
+    ax.bar(x + 0.2, [r.top1pct for r in rows], 0.4, label="top-1 %")
+    ax.axhline(0.8, color="grey", lw=0.8, ls="--")
+    ax.set(ylim=(0, 1.02), ylabel="3D-2D recall", title=title)
+    ax.set_xticks(x, labels, fontsize=7)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_open(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=110)
+    plt.close(fig)
+    return path
