@@ -21,8 +21,8 @@ model:
   pca_dim: 256
 train:
   seed: 0
-  threads: 2
-  phase1_epochs: 64
+  threads: 1
+  phase1_epochs: 48
   phase1_places: 16
   phase1_lr: 0.001
   phase1_lr_final: 0.05

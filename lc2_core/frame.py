@@ -39,8 +39,8 @@ __all__ = ["InputFrame", "camera_from_config", "disparity_input", "range_inputs"
 
 _SAME_SURFACE = 0.1  # neighbours within 10 % of each other's range are one surface
 # Measured on the default town (20 images, correlation of range vs camera input where both
-# are valid): 1 re-lookup 0.981, 0 re-lookups 0.978, 2 no better; rendering at twice the
-# size and averaging down 0.981 vs 0.981 at 4x the time. Hence 1 and 1.
+# are valid; docs/generalisation.md): 1 re-lookup 0.981, none 0.978, 2 no better; rendering
+# at twice the size and averaging down 0.981 too, at 3.7x the time. Hence 1 and 1.
 _PARALLAX_STEPS = 1  # re-lookups from the found point (LiDAR-camera offset)
 _SUPERSAMPLE = 1  # render at this multiple of the input size, then area-average down
 
@@ -242,21 +242,22 @@ def range_inputs(range_image: np.ndarray, lidar: LidarModel, camera: CameraModel
         raise ProjectionError(f"range image must be H x W, got shape {rng.shape}")
     rng = np.where(np.isfinite(rng) & (rng > 0), rng, np.float32(0))
     row_el = row_elevations(lidar, rng.shape[0])
-    fov = (lidar.fov_up_deg, lidar.fov_down_deg)
     fov = (np.radians(lidar.fov_up_deg), np.radians(lidar.fov_down_deg))
     centre = np.asarray(camera.T_lidar_camera, dtype=np.float32)[:3, 3]
-    out = []
-    for yaw in np.asarray(yaws_deg, dtype=np.float64).ravel():
-        unit, zscale = _unit_rays(camera, frame, float(yaw))
-        dist = _lookup(rng, row_el, fov, unit)  # first guess: the LiDAR sits at the centre
-        for _ in range(_PARALLAX_STEPS):
-            point = centre + dist[:, None] * unit
-            seen = _lookup(rng, row_el, fov, point)
-            # the returned surface point, projected back onto the camera ray
-            norm = np.maximum(np.linalg.norm(point, axis=1), np.float32(1e-6))
-            hit = (seen / norm)[:, None] * point
-            dist = np.maximum(((hit - centre) * unit).sum(axis=1), np.float32(0))
-        h, w = frame.height * _SUPERSAMPLE, frame.width * _SUPERSAMPLE
-        zdepth = (dist * zscale).reshape(h, w)
-        out.append(resize_masked(zdepth, frame.height, frame.width))
+    yaws = np.asarray(yaws_deg, dtype=np.float64).ravel()
+    # every view's rays in one batch: the lookups cost per call, not per ray, at this size
+    rays = [_unit_rays(camera, frame, float(yaw)) for yaw in yaws]
+    unit = np.concatenate([r[0] for r in rays])
+    zscale = np.concatenate([r[1] for r in rays])
+    dist = _lookup(rng, row_el, fov, unit)  # first guess: the LiDAR sits at the centre
+    for _ in range(_PARALLAX_STEPS):
+        point = centre + dist[:, None] * unit
+        seen = _lookup(rng, row_el, fov, point)
+        # the returned surface point, projected back onto the camera ray
+        norm = np.maximum(np.linalg.norm(point, axis=1), np.float32(1e-6))
+        hit = (seen / norm)[:, None] * point
+        dist = np.maximum(((hit - centre) * unit).sum(axis=1), np.float32(0))
+    h, w = frame.height * _SUPERSAMPLE, frame.width * _SUPERSAMPLE
+    zdepth = (dist * zscale).reshape(yaws.size, h, w)
+    out = [resize_masked(z, frame.height, frame.width) for z in zdepth]
     return normalised_disparity(np.stack(out), depth)
