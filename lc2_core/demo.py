@@ -17,8 +17,10 @@ Steps (``python -m lc2_core.demo [--config C] [--out DIR] [--cache DIR]``):
 4. the report (:mod:`lc2_core.report`) of the recorded outputs against the ground truth:
    candidates, accepted / rejected loops and their precision, ATE of odometry and of the
    correction, per-node latency percentiles (``/diagnostics``) and end-to-end latency from
-   the recorded stamps; ``trajectories.png`` (Fig. 6 style) and the recall@N plot of
-   ``lc2 eval recall``.
+   the recorded stamps, and the localization state the pose-graph node published
+   (``lc2/localization_state``, recorded): when the run became localized and how many
+   keyframes were localized on a wrong solution; ``trajectories.png`` (Fig. 6 style) and
+   the recall@N plot of ``lc2 eval recall``.
 
 Everything printed is computed from the files the run wrote; a step that fails stops the
 demo with its error (exit 1) instead of printing a number it does not have.
@@ -50,7 +52,8 @@ from lc2_core.errors import OfflineError
 from lc2_core.io import atomic_write_json, atomic_write_text
 
 __all__ = ["LIVE_TOPICS", "LiveResult", "cache_key", "cached_database", "cached_dataset",
-           "code_version", "demo_config", "live_run_folder", "main", "run_demo", "run_live"]
+           "code_version", "demo_config", "keyframe_states", "live_run_folder", "main",
+           "run_demo", "run_live"]
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +61,8 @@ PACKAGE = Path(__file__).resolve().parent
 
 #: recorded during the live run (small messages only; the clouds are in the input bag).
 LIVE_TOPICS = ("/lc2/odom_corrected", "/lc2/loop_candidates", "/lc2/descriptor",
-               "/lc2/global_pose", "/lc2/map_to_odom", "/diagnostics", "/odom")
+               "/lc2/global_pose", "/lc2/map_to_odom", "/lc2/localization_state",
+               "/diagnostics", "/odom")
 
 _SIM_CODE = ("sim", "dataset.py", "sensors.py", "presets", "depth.py", "geometry.py",
              "trajectory.py", "geodesy.py", "msgs.py")
@@ -372,9 +376,39 @@ def _node_latency(diagnostics: dict[str, dict[str, str]]) -> dict[str, dict[str,
     return out
 
 
+def keyframe_states(keyframe_ns: Sequence[int], corrected_recv_ns: dict[int, int],
+                    states: Sequence[tuple[int, str]]) -> list[str]:
+    """Per keyframe the localization state a subscriber held when the keyframe's corrected
+    pose arrived: the last ``lc2/localization_state`` message the recorder received at or
+    before it received the ``lc2/odom_corrected`` sample stamped like the keyframe.
+
+    The state message has no stamp, so the two are matched by reception time in the one
+    recording process; the node publishes a change right after the corrected pose that
+    caused it, so a change shows from that keyframe or the next sample on.
+
+    Args:
+        keyframe_ns: keyframe stamps (ns).
+        corrected_recv_ns: reception time (ns) of each recorded corrected sample, by stamp.
+        states: ``(reception ns, state)`` of each recorded state message.
+
+    Returns:
+        One state per keyframe; ``unknown`` where no corrected sample was recorded at its
+        stamp or no state had been received yet.
+    """
+    order = sorted(states)
+    recv = np.array([t for t, _ in order], dtype=np.int64)
+    out = []
+    for stamp in keyframe_ns:
+        t = corrected_recv_ns.get(int(stamp))
+        n = 0 if t is None else int(np.searchsorted(recv, t, side="right"))
+        out.append(order[n - 1][1] if n else "unknown")
+    return out
+
+
 def live_run_folder(cfg: Config, input_bag: Path, live: LiveResult, out: Path) -> Any:
     """Turn a live run (recording + saved graph) into a run folder like ``lc2 offline``'s
-    (:func:`lc2_core.offline.write_run`), so one report serves both.
+    (:func:`lc2_core.offline.write_run`), so one report serves both; with the recorded
+    ``lc2/localization_state`` also ``localization.csv`` (:func:`keyframe_states`).
 
     Returns:
         The :class:`~lc2_core.offline.OfflineRun` written.
@@ -386,6 +420,7 @@ def live_run_folder(cfg: Config, input_bag: Path, live: LiveResult, out: Path) -
     from lc2_core.offline import OfflineRun, write_run
     from lc2_core.posegraph.candidates import LoopCandidate
     from lc2_core.posegraph.online import OnlinePoseGraph
+    from lc2_core.report import LOCALIZATION_FILE, write_localization
     from lc2_core.trajectory import Trajectory
 
     def traj(items: list[tuple[int, np.ndarray]]) -> Trajectory:
@@ -405,13 +440,19 @@ def live_run_folder(cfg: Config, input_bag: Path, live: LiveResult, out: Path) -
     candidates: list[LoopCandidate] = []
     queries: list[tuple[int, int, float]] = []
     counts: Counter[str] = Counter()
+    corrected_recv: dict[int, int] = {}
+    states: list[tuple[int, str]] = []
     with Bag(live.recording) as rec:
-        wanted = [t for t in ("/lc2/odom_corrected", "/lc2/loop_candidates", "/lc2/descriptor")
-                  if t in rec.topics]
-        for topic, _type, _t, msg in rec.messages(wanted):
+        wanted = [t for t in ("/lc2/odom_corrected", "/lc2/loop_candidates", "/lc2/descriptor",
+                              "/lc2/localization_state") if t in rec.topics]
+        for topic, _type, t_ns, msg in rec.messages(wanted):
+            if topic == "/lc2/localization_state":
+                states.append((t_ns, str(msg.data)))
+                continue
             stamp = stamp_to_ns(msg.header.stamp)
             if topic == "/lc2/odom_corrected":
                 corrected.append((stamp, pose_to_matrix(msg.pose.pose)))
+                corrected_recv.setdefault(stamp, t_ns)
             elif topic == "/lc2/descriptor":
                 queries.append((stamp, stamp, float("nan")))
             else:
@@ -451,8 +492,14 @@ def live_run_folder(cfg: Config, input_bag: Path, live: LiveResult, out: Path) -
         truth=traj(truth) if truth else None, counts=dict(counts), drops=dict(drops),
         latency_ms=_node_latency(live.diagnostics) | _recorded_latency(live.recording),
         seconds=live.seconds)
+    # the state at the end (it may change after the last keyframe: loops still in flight)
+    final = {"localization_final": max(states)[1]} if states else {}
     write_run(run, out, cfg, source={"kind": "live", "bag": str(input_bag),
-                                     "recording": str(live.recording)}, graph=None)
+                                     "recording": str(live.recording)}, graph=None,
+              extra=final)
+    if states:
+        write_localization(out / LOCALIZATION_FILE, [s * 1e-9 for s in kf_ns],
+                           keyframe_states(kf_ns, corrected_recv, states))
     shutil.copyfile(live.graph, out / "graph.npz")
     return run
 

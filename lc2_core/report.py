@@ -10,6 +10,11 @@ against the ground truth (``gt.tum``) when there is one:
   what ``lc2/odom_corrected`` published) and of the final corrected keyframes, all in the
   ``map`` frame without any alignment (relocalisation is about the map frame), and after a
   best rigid alignment (the shape error alone).
+* the localization state (``localization.csv``: the state the pose-graph node had published
+  on ``lc2/localization_state`` when each keyframe's corrected pose came out, see
+  :func:`lc2_core.demo.keyframe_states`): when the run first became ``localized``
+  (keyframe, time since the first odometry sample, odometry distance driven), and the
+  keyframes *localized on a wrong solution* (:func:`localization_summary`).
 
 Nothing is made up: a number that cannot be computed (no ground truth, no loops) is
 ``None`` in the JSON and ``n/a`` in the text. :func:`plot_run` draws the trajectories with
@@ -21,6 +26,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,11 +35,25 @@ import numpy as np
 from lc2_core.config import Config
 from lc2_core.errors import OfflineError
 from lc2_core.evaluation.trajectory_metrics import position_errors
-from lc2_core.io import atomic_write_json
+from lc2_core.geometry import path_length
+from lc2_core.io import atomic_write_json, atomic_write_text
 from lc2_core.trajectory import Trajectory, read_tum
 
-__all__ = ["associate", "ate", "evaluate_run", "format_report", "plot_run",
-           "read_loops"]
+__all__ = ["LOCALIZATION_FILE", "WRONG_MIN_M", "WRONG_ODOM_FACTOR", "associate", "ate",
+           "evaluate_run", "format_report", "localization_summary", "plot_run",
+           "read_localization", "read_loops", "write_localization"]
+
+#: Per keyframe the localization state the node reported (``keyframe,stamp,state``).
+LOCALIZATION_FILE = "localization.csv"
+#: A keyframe is *localized on a wrong solution* when its state is ``localized`` and the
+#: horizontal error of its corrected position (map frame, as published) exceeds
+#: ``max(WRONG_MIN_M, WRONG_ODOM_FACTOR *`` the odometry's own horizontal error there``)``,
+#: the odometry's error taken after its best rigid alignment to the ground truth over the
+#: run (its odom frame is arbitrary; aligned is the best it could be in the map frame): a
+#: claim of localization clearly worse than not correcting at all, and beyond what geotag
+#: noise explains.
+WRONG_MIN_M = 10.0
+WRONG_ODOM_FACTOR = 2.0
 
 
 def associate(est: Trajectory, ref: Trajectory, max_dt_s: float = 0.02
@@ -80,6 +100,127 @@ def read_loops(path: str | Path) -> list[dict[str, Any]]:
                 "status": r["status"], "reason": r["reason"],
                 "distance": float(r["distance"]) if r["distance"] else math.nan})
     return rows
+
+
+def write_localization(path: str | Path, stamps: Sequence[float], states: Sequence[str]
+                       ) -> None:
+    """Write :data:`LOCALIZATION_FILE`: one row per keyframe (index, stamp, state)."""
+    atomic_write_text(path, "keyframe,stamp,state\n" + "".join(
+        f"{k},{t:.9f},{s}\n" for k, (t, s) in enumerate(zip(stamps, states, strict=True))))
+
+
+def read_localization(path: str | Path) -> tuple[np.ndarray, list[str]]:
+    """Keyframe stamps and states of a :data:`LOCALIZATION_FILE`.
+
+    Raises:
+        OfflineError: a row without a number stamp or a keyframe out of order.
+    """
+    stamps, states = [], []
+    with open(path, newline="") as fh:
+        for n, r in enumerate(csv.DictReader(fh)):
+            try:
+                if int(r["keyframe"]) != n:
+                    raise ValueError(f"keyframe {r['keyframe']} where {n} was expected")
+                stamps.append(float(r["stamp"]))
+                states.append(r["state"])
+            except (KeyError, TypeError, ValueError) as exc:
+                raise OfflineError(f"{path}:{n + 2}: bad row: {exc}") from None
+    return np.asarray(stamps, dtype=np.float64), states
+
+
+def _runs(mask: np.ndarray) -> int:
+    """Length of the longest run of consecutive true values."""
+    best = cur = 0
+    for v in mask:
+        cur = cur + 1 if v else 0
+        best = max(best, cur)
+    return best
+
+
+def localization_summary(states: Sequence[str], stamps: np.ndarray, start_stamp: float,
+                         path_m: np.ndarray, corrected_xy: np.ndarray | None = None,
+                         odom_xy: np.ndarray | None = None, gt_xy: np.ndarray | None = None
+                         ) -> dict[str, Any]:
+    """When a run became localized and how long it was localized on a wrong solution.
+
+    Args:
+        states: (K,) per keyframe the state reported with its corrected pose
+            (``not_localized``, ``localizing``, ``localized``, ``lost``; ``unknown`` when
+            none had been received yet).
+        stamps: (K,) keyframe stamps, seconds.
+        start_stamp: stamp of the run's first odometry sample.
+        path_m: (K,) odometry distance driven at each keyframe.
+        corrected_xy, odom_xy, gt_xy: (K, 2) corrected (as published then), odometry (any
+            frame: it is aligned to the ground truth) and ground-truth positions of the
+            keyframes; rows with NaN (no ground truth there) are not judged. Without them
+            only the first part is computed.
+
+    Returns:
+        ``states`` (keyframes per state), ``transitions`` (``[keyframe, state]`` at each
+        change), ``first_localized`` (``{"keyframe", "time_s", "distance_m"}`` or None) and,
+        with ground truth, ``wrong`` (``keyframes`` localized on a wrong solution, their
+        ``longest_run``, the ``first`` such keyframe or None, the rule's ``min_m`` and
+        ``odom_factor``) - see :data:`WRONG_MIN_M`.
+    """
+    st = list(states)
+    counts: dict[str, int] = {}
+    transitions: list[list[Any]] = []
+    for k, s in enumerate(st):
+        counts[s] = counts.get(s, 0) + 1
+        if not k or s != st[k - 1]:
+            transitions.append([k, s])
+    loc = np.array([s == "localized" for s in st], dtype=bool)
+    first = int(np.argmax(loc)) if loc.any() else None
+    out: dict[str, Any] = {"states": counts, "transitions": transitions,
+                           "first_localized": None if first is None else {
+                               "keyframe": first,
+                               "time_s": float(stamps[first] - start_stamp),
+                               "distance_m": float(path_m[first])}}
+    if corrected_xy is None or odom_xy is None or gt_xy is None:
+        return out
+    gt = np.asarray(gt_xy, dtype=np.float64)
+    err = np.linalg.norm(np.asarray(corrected_xy, dtype=np.float64) - gt, axis=1)
+    odom = np.asarray(odom_xy, dtype=np.float64)
+    have = np.isfinite(gt).all(1) & np.isfinite(odom).all(1)
+    odom_err = np.full(len(gt), np.nan)
+    if have.sum() >= 3:
+        pad = np.zeros((int(have.sum()), 1))
+        odom_err[have] = position_errors(np.hstack([odom[have], pad]),
+                                         np.hstack([gt[have], pad]), align=True)
+    with np.errstate(invalid="ignore"):
+        wrong = loc & (err > np.maximum(WRONG_MIN_M, WRONG_ODOM_FACTOR * odom_err))
+    out["wrong"] = {"keyframes": int(wrong.sum()), "longest_run": _runs(wrong),
+                    "first": int(np.argmax(wrong)) if wrong.any() else None,
+                    "judged": int(np.sum(loc & np.isfinite(err))),
+                    "min_m": WRONG_MIN_M, "odom_factor": WRONG_ODOM_FACTOR}
+    return out
+
+
+def _localization(folder: Path, kf: Trajectory, odom: Trajectory, corrected: Trajectory,
+                  gt: Trajectory | None) -> dict[str, Any] | None:
+    """:func:`localization_summary` of a run folder's :data:`LOCALIZATION_FILE` (None when
+    the run recorded no state)."""
+    path = folder / LOCALIZATION_FILE
+    if not path.is_file():
+        return None
+    stamps, states = read_localization(path)
+    if len(stamps) != len(kf) or not np.allclose(stamps, kf.stamps, atol=1e-6):
+        raise OfflineError(f"{path} does not match keyframes.tum ({len(stamps)} rows for "
+                           f"{len(kf)} keyframes)")
+    i, j = associate(kf, odom)
+    # along the odometry samples; between keyframes when some have no odometry sample
+    path_m = path_length(odom.positions)[j] if len(i) == len(kf) else path_length(kf.positions)
+    start = float(odom.stamps[0]) if len(odom) else float(stamps[0]) if len(stamps) else 0.0
+    if gt is None:
+        return localization_summary(states, stamps, start, path_m)
+    xy = {}
+    for name, traj in (("corrected", corrected), ("gt", gt)):
+        full = np.full((len(kf), 2), np.nan)
+        i, j = associate(kf, traj)
+        full[i] = traj.positions[j, :2]
+        xy[name] = full
+    return localization_summary(states, stamps, start, path_m, xy["corrected"],
+                                kf.positions[:, :2], xy["gt"])
 
 
 def _read(folder: Path, name: str) -> Trajectory | None:
@@ -149,6 +290,9 @@ def evaluate_run(folder: str | Path, cfg: Config, write: bool = True) -> dict[st
                       for name, traj in (("odometry", odom), ("corrected", corrected),
                                          ("keyframes_corrected", kf_corr))}
         rep["loop_truth"] = [r["true"] for r in loops]
+    rep["localization"] = _localization(folder, kf, odom, corrected, gt)
+    if rep["localization"] is not None:
+        rep["localization"]["final_state"] = summary.get("localization_final")
     if write:
         atomic_write_json(folder / "report.json", rep)
     return rep
@@ -188,6 +332,7 @@ def format_report(rep: dict[str, Any]) -> str:
             lines.append(f"  {name:<30}{_num(m and m['rmse']):>10}{_num(a and a['rmse']):>10}")
     else:
         lines.append("no ground truth in the input: no precision or ATE")
+    lines += _format_localization(rep.get("localization"))
     lat = rep.get("latency_ms") or {}
     if lat:
         lines.append(f"{'latency [ms]':<32}{'p50':>8}{'p95':>10}{'max':>10}{'n':>8}")
@@ -196,6 +341,27 @@ def format_report(rep: dict[str, Any]) -> str:
                 lines.append(f"  {name:<30}{_num(v.get('p50')):>8}{_num(v.get('p95')):>10}"
                              f"{_num(v.get('max')):>10}{v['n']:>8}")
     return "\n".join(lines)
+
+
+def _format_localization(loc: dict[str, Any] | None) -> list[str]:
+    """The report's localization-state lines."""
+    if loc is None:
+        return ["localization state: not recorded"]
+    first = loc["first_localized"]
+    lines = ["localization state: " + (
+        "never localized" if first is None else
+        f"localized from keyframe {first['keyframe']} ({first['time_s']:.1f} s, "
+        f"{first['distance_m']:.0f} m driven)")
+        + "; keyframes per state: " + ", ".join(f"{k} {v}" for k, v in loc["states"].items())
+        + (f"; at the end {loc['final_state']}" if loc.get("final_state") else "")]
+    wrong = loc.get("wrong")
+    if wrong is not None:
+        lines.append(
+            f"localized on a wrong solution (error > max({wrong['min_m']:g} m, "
+            f"{wrong['odom_factor']:g} x odometry's)): {wrong['keyframes']} of "
+            f"{wrong['judged']} localized keyframes, longest run {wrong['longest_run']}"
+            + ("" if wrong["first"] is None else f", first at keyframe {wrong['first']}"))
+    return lines
 
 
 def plot_run(folder: str | Path, rep: dict[str, Any], title: str = "") -> list[Path]:

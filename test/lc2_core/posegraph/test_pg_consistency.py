@@ -172,36 +172,70 @@ def test_online_graph_decides_as_the_batch_solve(town, kind: str, ratio: float) 
     assert online[~truth].sum() <= 0.05 * max(1, (~truth).sum())
 
 
-def test_localization_state_on_a_scripted_stream(town) -> None:
-    """none -> true loops -> wrong loops -> true loops: not_localized, localizing (held),
-    localized, lost after ``lost_after_loops`` disagreeing loops, localized again; never
-    localized while the solution is wrong."""
-    from lc2_core.posegraph import LocalizationState, LoopCandidate, OnlinePoseGraph
+def _scripted_stream(town, cfg: PoseGraphConfig, end: int, offset: np.ndarray | None = None
+                     ) -> tuple[list, dict]:
+    """none -> true loops -> wrong loops (keyframes 450-649: a random geotag 100-300 m away,
+    or the true one moved by ``offset``) -> true loops, through an online graph; per
+    keyframe the state and the corrected pose as the node publishes them with that
+    keyframe's odometry (before its loop), and the demo report's
+    :func:`~lc2_core.report.localization_summary` of them."""
+    from lc2_core.geometry import path_length
+    from lc2_core.posegraph import LoopCandidate, OnlinePoseGraph
+    from lc2_core.report import localization_summary
 
-    gt, odom = town["gt"], town["odom"]
+    gt, odom = town["gt"][:end], town["odom"][:end]
     good, _ = _stream(town, "shift", 0.0)
     good_at = {lp.keyframe: lp for lp in good}
     rng = np.random.default_rng(5)
-    og = OnlinePoseGraph(CFG)
-    seen: list[tuple[int, LocalizationState]] = []
+    og = OnlinePoseGraph(cfg)
+    seen, published = [], []
     for i, pose in enumerate(odom):
         og.add_keyframe(0.1 * i, pose)
+        seen.append((i, og.state))
+        published.append(og.latest_pose()[:2, 3])
         if i in good_at and (i < 150 or 300 <= i < 450 or i >= 650):
             lp = good_at[i]
             og.add_loop(LoopCandidate(0.1 * i, i, lp.db_index, *lp.xyz))
-        elif i in good_at and 450 <= i < 650:  # wrong: a random geotag 100-300 m away
-            far = gt[i, :3, 3] + np.r_[rng.uniform(100, 300) * np.array(
-                [np.cos(a := rng.uniform(0, 2 * np.pi)), np.sin(a)]), 0.0]
+        elif i in good_at and 450 <= i < 650:
+            far = gt[i, :3, 3] + (np.r_[offset, 0.0] if offset is not None else np.r_[
+                rng.uniform(100, 300) * np.array([np.cos(a := rng.uniform(0, 2 * np.pi)),
+                                                  np.sin(a)]), 0.0])
             og.add_loop(LoopCandidate(0.1 * i, i, 9999, *far))
-        seen.append((i, og.state))
-        if og.state == LocalizationState.LOCALIZED:
-            err = np.linalg.norm(og.poses()[i, :2, 3] - gt[i, :2, 3])
-            assert err < 15.0, (i, err)
+    summary = localization_summary([str(s) for _, s in seen], 0.1 * np.arange(end), 0.0,
+                                   path_length(odom[:, :3, 3]), np.stack(published),
+                                   odom[:, :2, 3], gt[:, :2, 3])
+    return seen, summary
+
+
+def test_localization_state_on_a_scripted_stream(town) -> None:
+    """none -> true loops -> wrong loops -> true loops: not_localized, localizing (held),
+    localized, lost after ``lost_after_loops`` disagreeing loops, localized again; the
+    demo report's count of keyframes localized on a wrong solution is 0."""
+    from lc2_core.posegraph import LocalizationState
+
+    seen, summary = _scripted_stream(town, CFG, len(town["odom"]))
     states = [s for _, s in seen]
     assert states[0] == LocalizationState.NOT_LOCALIZED
     assert LocalizationState.LOCALIZING in states[:300]
     first = next(i for i, s in seen if s == LocalizationState.LOCALIZED)
-    assert first < 450
+    assert first < 450 and summary["first_localized"]["keyframe"] == first
+    # the odometry steps are 1 m (with 0.3 deg yaw noise)
+    assert summary["first_localized"]["distance_m"] == pytest.approx(first, abs=0.5)
     lost = [i for i, s in seen if s == LocalizationState.LOST]
     assert lost and 450 < lost[0] < 650
     assert seen[-1][1] == LocalizationState.LOCALIZED and min(lost) < 650 <= max(lost) + 200
+    assert summary["wrong"]["keyframes"] == 0 and summary["wrong"]["judged"] > 300
+
+
+def test_a_wrong_solution_is_counted_without_the_gate(town) -> None:
+    """The same stream, its wrong loops all 150 m east of the truth, with every loop
+    accepted (no gate, ``rejection: none``): they drag the solution away while the state
+    says localized, and the report counts those keyframes (far more than the issue's 10)."""
+    cfg = dataclasses.replace(CFG, consistency_gate=False, rejection="none")
+    _, summary = _scripted_stream(town, cfg, 650, offset=np.array([150.0, 0.0]))
+    wrong = summary["wrong"]
+    assert summary["first_localized"]["keyframe"] < 450
+    # measured: 196 keyframes, all in one run from keyframe 454 (errors 33 - 116 m against
+    # an aligned odometry's 0.2 - 1.7 m); the gated run above: 0
+    assert wrong["longest_run"] > 150 and wrong["keyframes"] == wrong["longest_run"]
+    assert 450 <= wrong["first"] < 470
