@@ -6,10 +6,16 @@ equal within a small tolerance.
 The database holds the range descriptors of the replayed session's own scans at its image
 instants, so retrieval finds revisited places whatever the shipped model's training and
 the run has accepted loops to compare.
+
+Its retrieval finds true loops only, so the odometry-consistency gate has nothing to refuse;
+:func:`test_gate_decisions_live_equal_offline` checks the gate's decisions on a stream with
+false loops: the pose-graph node over ROS, the same core offline and the batch solve, on a
+turning drive.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -95,3 +101,99 @@ def test_offline_equals_live(self_database, own_ros_domain: int, tmp_path: Path)
     assert np.linalg.norm(last_l[:3, 3] - last_o[:3, 3]) < 0.25 * moved
     cos = (np.trace(last_l[:3, :3].T @ last_o[:3, :3]) - 1.0) / 2.0
     assert np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) < 2.0
+
+
+def _staircase(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Ground truth in 1 m steps along legs of 40-70 m turning left or right (a drive whose
+    loops pin a rigid fit, so the odometry-consistency gate judges them), and an odometry
+    starting 20 deg and (5, -3) m off with a yaw random walk and bias."""
+    from lc2_core.geometry import se3_inverse, yaw_matrix
+
+    rng = np.random.default_rng(seed)
+    poses, yaw, p, turn = [], 0.0, np.zeros(3), 1.0
+    while len(poses) < n:
+        for _ in range(int(rng.uniform(40, 70))):
+            poses.append(yaw_matrix(yaw, tuple(p)))
+            p = p + np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        yaw += turn * np.pi / 2
+        turn = -turn if rng.random() < 0.7 else turn
+    gt = np.stack(poses[:n])
+    rel = se3_inverse(gt[:-1]) @ gt[1:]
+    odom = [yaw_matrix(np.radians(20.0), (5.0, -3.0, 0.0)) @ gt[0]]
+    for r in rel:
+        odom.append(odom[-1] @ yaw_matrix(np.radians(0.01) + rng.normal(0, np.radians(0.3)))
+                    @ r)
+    return gt, np.stack(odom)
+
+
+@pytest.mark.timeout(120)
+def test_gate_decisions_live_equal_offline(ros) -> None:
+    """With the odometry-consistency gate on, the pose-graph node (over ROS) and the same
+    core fed the same messages offline make the same decision on every loop of a 50 %
+    random-false stream on a turning drive, and both agree with the batch solve on the same
+    candidates (the gate refuses the false loops in all three)."""
+    from nav_msgs.msg import Odometry
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import PointCloud2
+
+    from lc2_core.pipeline import PoseGraphStage
+    from lc2_core.posegraph import GeotagLoop, build_geotag_graph, solve
+    from lc2_core.posegraph.adversarial import adversarial_candidates
+    from lc2_ros.conversions import array_to_cloud, make_header, matrix_to_odometry
+    from lc2_ros.pose_graph_node import PoseGraphNode
+    from lc2_ros.retrieval_node import CANDIDATE_DTYPE
+
+    gt, odom = _staircase(420)
+    rng = np.random.default_rng(1)
+    db_gt = gt[::5, :3, 3] + rng.normal(0, 1.5, (len(gt[::5]), 3)) * [1, 1, 0]
+    tags = db_gt + rng.normal(0, 2.5, db_gt.shape)
+    q = np.arange(3, len(gt), 5)
+    t0_ns, step_ns = 100 * 10**9, 10**8
+    cands = adversarial_candidates("random", (t0_ns + q * step_ns) * 1e-9, gt[q, :3, 3],
+                                   db_gt, tags, false_ratio=0.5, seed=2)
+    by_stamp = {round(c.query_stamp * 1e9): c for c in cands}
+
+    node = ros.add(PoseGraphNode(context=ros.context, namespace=ros.ns, parameter_overrides=[
+        Parameter("nodes.log_throttle_s", value=60.0)]))
+    assert node.cfg.pose_graph.consistency_gate  # the shipped default
+    od_pub = ros.publisher(Odometry, "odom")
+    cand_pub = ros.publisher(PointCloud2, "lc2/loop_candidates")
+    offline = PoseGraphStage(node.cfg)
+    inputs = node.diag.snapshot
+    for i, pose in enumerate(odom):
+        stamp = t0_ns + i * step_ns
+        od_pub.publish(matrix_to_odometry(pose, make_header(stamp, "odom"), "base_link"))
+        assert ros.spin_until(lambda w=i + 1: inputs()["inputs"].get("odom", 0) >= w)
+        offline.on_odom(stamp, pose)
+        if (c := by_stamp.get(stamp)) is not None:
+            table = np.zeros(1, CANDIDATE_DTYPE)
+            table[0] = (c.x, c.y, c.z, np.nan, 0.3, c.db_index, 0, np.nan)
+            n = inputs()["inputs"].get("lc2/loop_candidates", 0)
+            cand_pub.publish(array_to_cloud(table, make_header(stamp, "map")))
+            assert ros.spin_until(lambda n=n: inputs()["inputs"].get(
+                "lc2/loop_candidates", 0) > n)
+            offline.on_candidates(stamp, [dataclasses.replace(c, distance=0.3)])
+    assert node.diag.snapshot()["drops"] == {}
+
+    def decisions(graph) -> list[tuple[int, int, int, str]]:
+        return [(r.keyframe, r.candidate.db_index, r.status, r.decision.reason)
+                for r in graph.loops]
+
+    live = decisions(node.stage.graph)
+    assert len(live) == len(cands) and live == decisions(offline.graph)
+    np.testing.assert_allclose(node.stage.corrected_keyframes()[:, :3, 3],
+                               offline.corrected_keyframes()[:, :3, 3], atol=1e-6)
+    truth = np.array([np.linalg.norm(gt[i, :2, 3] - db_gt[c.db_index, :2]) <= 15.0
+                      for i, c in zip(q, cands, strict=True)])
+    accepted = np.array([s == 1 for _, _, s, _ in live])
+    # measured: all 42 true loops accepted, all 42 false ones refused by the gate
+    assert truth.sum() >= 40 and accepted[truth].mean() >= 0.9 and not accepted[~truth].any()
+    assert {why for _, _, s, why in live if s == 2} <= {"odometry_inconsistent",
+                                                       "odometry_ambiguous"}
+    # the batch evaluation (lc2 eval loops' solve) of the same candidates: the same set
+    kf = node.stage.graph.stamps
+    loops = [GeotagLoop(int(np.argmin(np.abs(kf - c.query_stamp))), c.db_index, c.xyz)
+             for c in cands]
+    batch = solve(build_geotag_graph(odom[np.round((kf * 1e9 - t0_ns) / step_ns).astype(int)],
+                                     loops, node.cfg.pose_graph), node.cfg.pose_graph)
+    np.testing.assert_array_equal(batch.accepted, accepted)
