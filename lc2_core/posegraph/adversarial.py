@@ -13,8 +13,11 @@ wrong. :func:`adversarial_candidates` builds the wrong streams met in practice, 
 
 Each query whose ground-truth nearest database image lies within ``positive_radius_m``
 starts from that true match; a fraction ``false_ratio`` of them (drawn at random; 1 = all)
-is replaced by the adversary. Truth is judged afterwards by ground truth, as for every
-candidate source (:func:`~lc2_core.posegraph.evaluate.candidate_truth`).
+is replaced by the adversary (the draw is
+:func:`~lc2_core.posegraph.candidates.ground_truth_matches`, shared with
+:func:`~lc2_core.posegraph.candidates.candidates_from_ground_truth`). Truth is judged
+afterwards by ground truth, as for every candidate source
+(:func:`~lc2_core.posegraph.evaluate.candidate_truth`).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from lc2_core.geometry import path_length
-from lc2_core.posegraph.candidates import LoopCandidate
+from lc2_core.posegraph.candidates import LoopCandidate, ground_truth_matches
 from lc2_core.posegraph.errors import PoseGraphError
 
 __all__ = ["ADVERSARIAL_KINDS", "adversarial_candidates"]
@@ -75,38 +78,26 @@ def adversarial_candidates(
         raise PoseGraphError(f"unknown adversarial kind {kind!r} ({', '.join(ADVERSARIAL_KINDS)})")
     if not 0.0 <= false_ratio <= 1.0:
         raise PoseGraphError(f"false_ratio must be in [0, 1], got {false_ratio}")
-    q = np.asarray(query_gt_positions, dtype=np.float64)
-    dbp = np.asarray(db_gt_positions, dtype=np.float64)
-    tags = np.asarray(db_geotags, dtype=np.float64)
-    stamps = np.asarray(query_stamps, dtype=np.float64)
-    if q.ndim != 2 or q.shape[1] != 3 or stamps.shape != (len(q),):
-        raise PoseGraphError("query positions must be (Q, 3) with (Q,) stamps")
-    if dbp.ndim != 2 or dbp.shape[1] != 3 or tags.shape != dbp.shape or len(dbp) < 2:
-        raise PoseGraphError("database positions and geotags must both be (M, 3), M >= 2")
-    yaw = np.full(len(dbp), np.nan) if db_yaw is None else np.asarray(db_yaw, np.float64)
-    idx = np.arange(len(q)) if query_indices is None else np.asarray(query_indices)
-    rng = np.random.default_rng(seed)
-    d = np.linalg.norm(q[:, None, :2] - dbp[None, :, :2], axis=2)
-    nearest = d.argmin(axis=1)
-    queries = np.flatnonzero(d[np.arange(len(q)), nearest] <= positive_radius_m)
-    replaced = set(rng.choice(queries, size=round(false_ratio * len(queries)),
-                              replace=False).tolist())
-    s = path_length(dbp[:, :2])  # along the database route (its images in capture order)
-    hub = int(rng.integers(len(dbp)))
+    m = ground_truth_matches(query_stamps, query_gt_positions, db_gt_positions, db_geotags,
+                             db_yaw, false_ratio=false_ratio,
+                             positive_radius_m=positive_radius_m, seed=seed,
+                             query_indices=query_indices, min_images=2)
+    # along the database route (its images in capture order)
+    s = path_length(np.asarray(db_gt_positions, dtype=np.float64)[:, :2])
+    hub = int(m.rng.integers(len(s)))
     out = []
-    for qi in queries:
-        j = int(nearest[qi])
-        if qi in replaced:
+    for qi in m.queries:
+        j = int(m.nearest[qi])
+        if qi in m.replaced:
             if kind == "shift":
                 target = s[j] + shift_m if s[j] + shift_m <= s[-1] else s[j] - shift_m
                 j = int(np.argmin(np.abs(s - target)))
             elif kind == "random":
-                far = np.flatnonzero(d[qi] >= min_false_m)
+                far = np.flatnonzero(m.distance[qi] >= min_false_m)
                 if far.size == 0:
                     continue
-                j = int(rng.choice(far))
+                j = int(m.rng.choice(far))
             else:
                 j = hub
-        out.append(LoopCandidate(float(stamps[qi]), int(idx[qi]), j, *map(float, tags[j]),
-                                 yaw=float(yaw[j]), rank=0))
+        out.append(m.candidate(qi, j))
     return out

@@ -29,8 +29,10 @@ from lc2_core.posegraph.errors import CandidateFileError, PoseGraphError
 
 __all__ = [
     "CSV_FIELDS",
+    "GroundTruthMatches",
     "LoopCandidate",
     "candidates_from_ground_truth",
+    "ground_truth_matches",
     "read_candidates",
     "write_candidates",
 ]
@@ -174,6 +176,79 @@ def read_candidates(path: str | Path) -> list[LoopCandidate]:
     return [_parse(dict(r), f"{path}:{i + 2}") for i, r in enumerate(reader)]
 
 
+@dataclass(frozen=True)
+class GroundTruthMatches:
+    """The queries that have a true match by ground truth, and which of them to make false:
+    what :func:`candidates_from_ground_truth` and
+    :func:`~lc2_core.posegraph.adversarial.adversarial_candidates` share.
+
+    Attributes:
+        stamps: (Q,) query stamps.
+        indices: (Q,) keyframe indices of the queries.
+        distance: (Q, M) horizontal ground-truth distance of each query to each image.
+        nearest: (Q,) nearest image of each query.
+        queries: indices (into Q) of the queries whose nearest image lies within the
+            positive radius, in order.
+        replaced: those of them drawn to be made false.
+        tags: (M, 3) geotags; yaw: (M,) their headings (NaN when unknown).
+        rng: the generator the draw used, for the false matches' own draws.
+    """
+
+    stamps: np.ndarray
+    indices: np.ndarray
+    distance: np.ndarray
+    nearest: np.ndarray
+    queries: np.ndarray
+    replaced: frozenset[int]
+    tags: np.ndarray
+    yaw: np.ndarray
+    rng: np.random.Generator
+
+    def candidate(self, qi: int, j: int) -> LoopCandidate:
+        """Query ``qi`` matched to image ``j`` (rank 0, no descriptor distance)."""
+        return LoopCandidate(float(self.stamps[qi]), int(self.indices[qi]), int(j),
+                             *map(float, self.tags[j]), yaw=float(self.yaw[j]), rank=0)
+
+
+def ground_truth_matches(
+    query_stamps: np.ndarray,
+    query_gt_positions: np.ndarray,
+    db_gt_positions: np.ndarray,
+    db_geotags: np.ndarray,
+    db_yaw: np.ndarray | None,
+    *,
+    false_ratio: float,
+    positive_radius_m: float,
+    seed: int,
+    query_indices: Sequence[int] | None,
+    min_images: int = 0,
+) -> GroundTruthMatches:
+    """Check the inputs, find each query's true match and draw ``round(false_ratio * n)`` of
+    the n queries that have one (see :class:`GroundTruthMatches`).
+
+    Raises:
+        PoseGraphError: inconsistent shapes or fewer than ``min_images`` images.
+    """
+    q = np.asarray(query_gt_positions, dtype=np.float64)
+    dbp = np.asarray(db_gt_positions, dtype=np.float64)
+    tags = np.asarray(db_geotags, dtype=np.float64)
+    stamps = np.asarray(query_stamps, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != 3 or stamps.shape != (q.shape[0],):
+        raise PoseGraphError("query positions must be (Q, 3) with (Q,) stamps")
+    if dbp.ndim != 2 or dbp.shape[1] != 3 or tags.shape != dbp.shape or len(dbp) < min_images:
+        raise PoseGraphError("database positions and geotags must both be (M, 3)"
+                             + (f", M >= {min_images}" if min_images else ""))
+    yaw = np.full(len(dbp), np.nan) if db_yaw is None else np.asarray(db_yaw, np.float64)
+    idx = np.arange(len(q)) if query_indices is None else np.asarray(query_indices)
+    rng = np.random.default_rng(seed)
+    d = np.linalg.norm(q[:, None, :2] - dbp[None, :, :2], axis=2)
+    nearest = d.argmin(axis=1)
+    queries = np.flatnonzero(d[np.arange(len(q)), nearest] <= positive_radius_m)
+    replaced = rng.choice(queries, size=round(false_ratio * len(queries)), replace=False)
+    return GroundTruthMatches(stamps, idx, d, nearest, queries,
+                              frozenset(replaced.tolist()), tags, yaw, rng)
+
+
 def candidates_from_ground_truth(
     query_stamps: np.ndarray,
     query_gt_positions: np.ndarray,
@@ -211,34 +286,19 @@ def candidates_from_ground_truth(
     Raises:
         PoseGraphError: inconsistent shapes or a ratio outside [0, 1).
     """
-    q = np.asarray(query_gt_positions, dtype=np.float64)
-    dbp = np.asarray(db_gt_positions, dtype=np.float64)
-    tags = np.asarray(db_geotags, dtype=np.float64)
-    stamps = np.asarray(query_stamps, dtype=np.float64)
-    if q.ndim != 2 or q.shape[1] != 3 or stamps.shape != (q.shape[0],):
-        raise PoseGraphError("query positions must be (Q, 3) with (Q,) stamps")
-    if dbp.ndim != 2 or dbp.shape[1] != 3 or tags.shape != dbp.shape:
-        raise PoseGraphError("database positions and geotags must both be (M, 3)")
     if not 0.0 <= false_ratio < 1.0:
         raise PoseGraphError(f"false_ratio must be in [0, 1), got {false_ratio}")
-    yaw = np.full(len(dbp), np.nan) if db_yaw is None else np.asarray(db_yaw, np.float64)
-    idx = np.arange(len(q)) if query_indices is None else np.asarray(query_indices)
-    rng = np.random.default_rng(seed)
-    d = np.linalg.norm(q[:, None, :2] - dbp[None, :, :2], axis=2)
-    nearest = d.argmin(axis=1)
-    has_pos = d[np.arange(len(q)), nearest] <= positive_radius_m
-    queries = np.flatnonzero(has_pos)
-    n_false = round(false_ratio * len(queries))
-    false_set = set(rng.choice(queries, size=n_false, replace=False).tolist())
+    m = ground_truth_matches(query_stamps, query_gt_positions, db_gt_positions, db_geotags,
+                             db_yaw, false_ratio=false_ratio,
+                             positive_radius_m=positive_radius_m, seed=seed,
+                             query_indices=query_indices)
     out = []
-    for qi in queries:
-        j = int(nearest[qi])
-        if qi in false_set:
-            far = np.flatnonzero(d[qi] > negative_radius_m)
+    for qi in m.queries:
+        j = int(m.nearest[qi])
+        if qi in m.replaced:
+            far = np.flatnonzero(m.distance[qi] > negative_radius_m)
             if far.size == 0:
                 continue
-            j = int(rng.choice(far))
-        out.append(LoopCandidate(query_stamp=float(stamps[qi]), query_index=int(idx[qi]),
-                                 db_index=j, x=float(tags[j, 0]), y=float(tags[j, 1]),
-                                 z=float(tags[j, 2]), yaw=float(yaw[j]), rank=0))
+            j = int(m.rng.choice(far))
+        out.append(m.candidate(qi, j))
     return out

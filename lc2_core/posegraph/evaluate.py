@@ -166,17 +166,24 @@ def evaluate_loops(stamps: np.ndarray, odom: np.ndarray, gt: np.ndarray,
     return ev
 
 
+def _session_queries(ds: Any, session: str, db_session: str) -> dict[str, Any]:
+    """The ground-truth generators' inputs for every image of ``session`` (its scan is the
+    query) against ``db_session``'s images, as keyword arguments."""
+    s, db = ds.session(session), ds.session(db_session)
+    scans = np.asarray(s.image_scan_index)
+    return {"query_stamps": np.asarray(s.scan_stamps)[scans],
+            "query_gt_positions": s.gt.positions[scans],
+            "db_gt_positions": db.camera_gt.positions, "db_geotags": db.geotags.xyz,
+            "db_yaw": db.geotags.yaw, "query_indices": scans.tolist()}
+
+
 def gt_candidates(ds: Any, session: str, db_session: str, *, false_ratio: float,
                   seed: int = 0, positive_radius_m: float = 10.0,
                   negative_radius_m: float = 25.0) -> list[LoopCandidate]:
     """Ground-truth candidates for every image of ``session`` (its scan is the query)."""
-    s, db = ds.session(session), ds.session(db_session)
-    scans = np.asarray(s.image_scan_index)
     return candidates_from_ground_truth(
-        np.asarray(s.scan_stamps)[scans], s.gt.positions[scans], db.camera_gt.positions,
-        db.geotags.xyz, db.geotags.yaw, false_ratio=false_ratio,
-        positive_radius_m=positive_radius_m, negative_radius_m=negative_radius_m, seed=seed,
-        query_indices=scans.tolist())
+        **_session_queries(ds, session, db_session), false_ratio=false_ratio,
+        positive_radius_m=positive_radius_m, negative_radius_m=negative_radius_m, seed=seed)
 
 
 def adversarial_session_candidates(ds: Any, session: str, db_session: str, kind: str, *,
@@ -184,12 +191,8 @@ def adversarial_session_candidates(ds: Any, session: str, db_session: str, kind:
                                    seed: int = 0) -> list[LoopCandidate]:
     """:func:`~lc2_core.posegraph.adversarial.adversarial_candidates` for every image of
     ``session`` (its scan is the query) against ``db_session``."""
-    s, db = ds.session(session), ds.session(db_session)
-    scans = np.asarray(s.image_scan_index)
-    return adversarial_candidates(
-        kind, np.asarray(s.scan_stamps)[scans], s.gt.positions[scans], db.camera_gt.positions,
-        db.geotags.xyz, db.geotags.yaw, false_ratio=false_ratio, shift_m=shift_m, seed=seed,
-        query_indices=scans.tolist())
+    return adversarial_candidates(kind, **_session_queries(ds, session, db_session),
+                                  false_ratio=false_ratio, shift_m=shift_m, seed=seed)
 
 
 def model_candidates(ds: Any, model: Any, session: str, db_session: str, *, top_k: int = 1,
