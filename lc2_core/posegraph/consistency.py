@@ -118,29 +118,35 @@ def _cross_extent(p: np.ndarray) -> float:
     return float(minor.max() - minor.min())
 
 
-def odometry_consistency(odom_xy: np.ndarray, odom_yaw: np.ndarray, path_m: np.ndarray,
-                         target_xy: np.ndarray, tested: np.ndarray, cfg: PoseGraphConfig,
-                         judge: np.ndarray | None = None) -> ConsistencyVerdict:
+def odometry_consistency(odom_poses: np.ndarray, path_m: np.ndarray, target_xy: np.ndarray,
+                         tested: np.ndarray, cfg: PoseGraphConfig,
+                         judge: np.ndarray | None = None,
+                         seeds: np.ndarray | None = None) -> ConsistencyVerdict:
     """Judge each tested loop against the tested loops near it (see the module).
 
     Args:
-        odom_xy: (L, 2) odometry position of each loop's keyframe.
-        odom_yaw: (L,) odometry heading of each loop's keyframe, radians.
+        odom_poses: (L, 4, 4) odometry pose of each loop's keyframe (its horizontal position
+            and heading are used).
         path_m: (L,) odometry path length at each loop's keyframe.
         target_xy: (L, 2) each loop's geotag.
         tested: (L,) bool, the loops that take part (the others are ``untested``).
         cfg: the ``pose_graph`` section (``loop_inlier_radius_m`` and ``consistency_*``).
         judge: (L,) bool, the tested loops to give a verdict (default all tested; the
             online graph judges the loops that arrive against the accepted ones).
+        seeds: (L,) the seed of each loop's RANSAC draws (default its index; the online
+            graph passes only the loops near the judged one, with the seeds they have in
+            the whole set).
 
     Returns:
         The per-loop verdict; deterministic for given inputs.
     """
-    p = np.asarray(odom_xy, dtype=np.float64).reshape(-1, 2)
-    yaw = np.asarray(odom_yaw, dtype=np.float64).reshape(-1)
+    poses = np.asarray(odom_poses, dtype=np.float64).reshape(-1, 4, 4)
+    p = poses[:, :2, 3]
+    yaw = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
     g = np.asarray(target_xy, dtype=np.float64).reshape(-1, 2)
     s = np.asarray(path_m, dtype=np.float64).reshape(-1)
     tested = np.asarray(tested, dtype=bool).reshape(-1)
+    seed_of = np.arange(len(p)) if seeds is None else np.asarray(seeds, dtype=np.int64)
     n = len(p)
     ok = np.zeros(n, dtype=bool)
     support = np.zeros(n, dtype=np.int64)
@@ -151,14 +157,15 @@ def odometry_consistency(odom_xy: np.ndarray, odom_yaw: np.ndarray, path_m: np.n
     for i in judged:
         win = idx_tested[np.abs(s[idx_tested] - s[i]) <= cfg.consistency_window_m]
         tol = radius + drift * np.abs(s[win] - s[i])
-        fit = _best_fit(p[win], yaw[win], g[win], tol, cfg, seed=int(i))
+        fit = _best_fit(p[win], yaw[win], g[win], tol, cfg, seed=int(seed_of[i]))
         if fit is None:
             reason[i] = "ambiguous"
             continue
         best, score = fit
         rest = ~best
         second = _best_fit(p[win][rest], yaw[win][rest], g[win][rest], tol[rest], cfg,
-                           seed=int(i) + 1, observable=False, tight=_RIVAL_TIGHT)
+                           seed=int(seed_of[i]) + 1, observable=False,
+                           tight=_RIVAL_TIGHT)
         if (second is not None and second[1] >= cfg.consistency_ambiguity * score
                 and second[0].sum() >= cfg.consistency_ambiguity * rest.sum()):
             reason[i] = "ambiguous"
@@ -203,7 +210,11 @@ def _best_fit(p: np.ndarray, yaw: np.ndarray, g: np.ndarray, tol: np.ndarray,
     if not usable.any():
         return None
     rot, t = _rigid_from_pairs(p, g, a[usable], b[usable])
-    res = np.linalg.norm(np.einsum("kij,mj->kmi", rot, p) + t[:, None, :] - g[None], axis=2)
+    # R p for every hypothesis and loop, written out (einsum "kij,mj->kmi" gives the same
+    # bits 25x slower: it was half the online graph's time)
+    rp = np.stack([rot[:, None, 0, 0] * p[None, :, 0] + rot[:, None, 0, 1] * p[None, :, 1],
+                   rot[:, None, 1, 0] * p[None, :, 0] + rot[:, None, 1, 1] * p[None, :, 1]], -1)
+    res = np.linalg.norm(rp + t[:, None, :] - g[None], axis=2)
     scores = _msac(res, tol[None])
     best: tuple[np.ndarray, float] | None = None
     # refine the best hypotheses (least squares on their inliers) until one is observable

@@ -912,9 +912,7 @@ def _consistency(lg: LoopGraph, tested: np.ndarray, cfg: PoseGraphConfig
     else the rejection reason (``odometry_inconsistent`` / ``odometry_ambiguous``)."""
     ia = np.array([e.index_a for e in lg.loops])
     targets = np.stack([np.asarray(e.target_xyz)[:2] for e in lg.loops])
-    rot = lg.odom_poses[ia, :2, :2]
-    verdict = odometry_consistency(lg.odom_poses[ia, :2, 3], np.arctan2(rot[:, 1, 0], rot[:, 0, 0]),
-                                   lg.path_length[ia], targets, tested, cfg)
+    verdict = odometry_consistency(lg.odom_poses[ia], lg.path_length[ia], targets, tested, cfg)
     return [None if (ok or not t) else f"odometry_{why}"
             for ok, t, why in zip(verdict.ok, tested, verdict.reason, strict=True)]
 

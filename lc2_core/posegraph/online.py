@@ -37,6 +37,7 @@ every loop with its status, so a restarted node resumes with its accepted loops.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import json
 import logging
@@ -145,6 +146,7 @@ class OnlinePoseGraph:
         self._recheck_cursor = 0
         self._edges: dict[int, LoopEdge] = {}
         self._reject_streak = 0
+        self._reset_index()
         self._estimate: gtsam.Values | None = None
         self._isam = self._new_isam()
 
@@ -246,7 +248,15 @@ class OnlinePoseGraph:
         self._loops = [r for r in self._loops if r.keyframe < n]
         self._per_keyframe = {k: c for k, c in self._per_keyframe.items() if k < n}
         self._edges, self._recheck_cursor, self._reject_streak = {}, 0, 0
+        self._reset_index()
         self._restart(estimate)
+
+    def _reset_index(self) -> None:
+        """Forget the loop index of :meth:`_index_loops` (rebuilt on the next use)."""
+        self._gated: list[LoopRecord] = []  # loops past the pre-graph gates, arrival order
+        self._indexed = 0  # self._loops[:n] are indexed
+        self._window_path: list[float] = []  # sorted path length of the _gated loops
+        self._window_at: list[int] = []  # their positions in _gated, in that order
 
     def _anchor_factor(self) -> gtsam.PriorFactorPose3:
         return gtsam.PriorFactorPose3(keyframe_key(0), gtsam.Pose3(self._anchor),
@@ -402,22 +412,43 @@ class OnlinePoseGraph:
         if recheck:
             self._recheck()
 
+    def _index_loops(self) -> None:
+        """Index the loops added since the last call (by :meth:`add_loop`, or appended by
+        :meth:`load`) that passed the pre-graph gates: their arrival order (the gate's
+        RANSAC seed) and their keyframes' path length (sorted, for the window search)."""
+        for rec in self._loops[self._indexed:]:
+            if gate_candidates([rec.candidate], self.cfg)[0] is None:
+                s = self._path[rec.keyframe]
+                k = bisect.bisect_right(self._window_path, s)
+                self._window_path.insert(k, s)
+                self._window_at.insert(k, len(self._gated))
+                self._gated.append(rec)
+        self._indexed = len(self._loops)
+
     def _inconsistent(self, rec: LoopRecord) -> str | None:
-        """The odometry-consistency gate on ``rec`` against every loop past the pre-graph
+        """The odometry-consistency gate on ``rec`` against the loops past the pre-graph
         gates, as the batch solve's first gate (the information test against the estimate
         plays the part of its second): None when it passes (or the gate does not apply),
-        else the rejection reason."""
-        recs = [r for r in self._loops if r.status != _REJECTED or _retestable(r.decision.reason)]
+        else the rejection reason. Only the loops within ``consistency_window_m`` of path
+        take part (the gate's verdict depends on no other), found in the sorted index: the
+        work per loop is bounded by the window, not the whole set."""
+        self._index_loops()
+        s = self._path[rec.keyframe]
+        w = self.cfg.consistency_window_m + 1e-6  # a superset: the gate filters exactly
+        lo = bisect.bisect_left(self._window_path, s - w)
+        hi = bisect.bisect_right(self._window_path, s + w)
+        at = [i for i in sorted(self._window_at[lo:hi]) if self._gated[i].status != _REJECTED
+              or _retestable(self._gated[i].decision.reason)]
+        recs = [self._gated[i] for i in at]
         if not gate_applies([self._edge(r) for r in recs], self.cfg):
             return None
-        kf = [r.keyframe for r in recs]
-        odom = np.stack([self._odom[k] for k in kf])
+        judge = np.array([r is rec for r in recs])
         verdict = odometry_consistency(
-            odom[:, :2, 3], np.arctan2(odom[:, 1, 0], odom[:, 0, 0]),
-            np.asarray(self._path)[kf], np.array([r.candidate.xyz[:2] for r in recs]),
-            np.ones(len(recs), dtype=bool), self.cfg,
-            judge=np.array([r is rec for r in recs]))
-        n = recs.index(rec)
+            np.stack([self._odom[r.keyframe] for r in recs]),
+            np.array([self._path[r.keyframe] for r in recs]),
+            np.array([r.candidate.xyz[:2] for r in recs]), np.ones(len(recs), dtype=bool),
+            self.cfg, judge=judge, seeds=np.array(at))
+        n = int(np.argmax(judge))
         return None if verdict.ok[n] else f"odometry_{verdict.reason[n]}"
 
     def _span(self, records: list[LoopRecord]) -> float:

@@ -94,8 +94,7 @@ def test_adversarial_kinds_make_the_wrong_matches_they_name(town) -> None:
 def _gate(town, loops, cfg=CFG):
     lg = build_geotag_graph(town["odom"], loops, cfg)
     ia = np.array([lp.keyframe for lp in loops])
-    yaw = np.arctan2(lg.odom_poses[ia, 1, 0], lg.odom_poses[ia, 0, 0])
-    return odometry_consistency(lg.odom_poses[ia, :2, 3], yaw, lg.path_length[ia],
+    return odometry_consistency(lg.odom_poses[ia], lg.path_length[ia],
                                 np.stack([lp.xyz[:2] for lp in loops]),
                                 np.ones(len(loops), dtype=bool), cfg)
 
@@ -117,7 +116,7 @@ def test_loops_along_one_straight_street_wait_for_a_turn() -> None:
     loops = [GeotagLoop(i, i, np.array([i + 80.0, 0.0, 0.0])) for i in range(0, 200, 5)]
     lg = build_geotag_graph(odom, loops, CFG)
     ia = np.array([lp.keyframe for lp in loops])
-    v = odometry_consistency(lg.odom_poses[ia, :2, 3], np.zeros(len(ia)), lg.path_length[ia],
+    v = odometry_consistency(lg.odom_poses[ia], lg.path_length[ia],
                              np.stack([lp.xyz[:2] for lp in loops]), np.ones(len(ia), bool),
                              CFG)
     assert not v.ok.any() and set(v.reason) == {"ambiguous"}
