@@ -74,6 +74,7 @@ from lc2_core.posegraph.graph import (
     solve,
     studentized_d2,
 )
+from lc2_core.posegraph.state_file import check_state, read_state, saved_config
 
 __all__ = ["SPAN_WAIVER", "STATE_FORMAT", "LocalizationState", "LoopRecord", "OnlinePoseGraph"]
 
@@ -600,48 +601,40 @@ class OnlinePoseGraph:
             cfg: configuration to continue with; default the one saved.
 
         Raises:
-            GraphStateError: unreadable, corrupt or foreign file.
+            GraphStateError: unreadable, corrupt, foreign or inconsistent file (see
+                :mod:`lc2_core.posegraph.state_file`); the message names it and the problem.
         """
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
-            meta = json.loads(bytes(data["meta"]).decode())
-        except (OSError, ValueError, KeyError) as exc:
-            raise GraphStateError(f"cannot read graph state {path}: {exc}") from exc
+        meta, arrays = read_state(path)
         if meta.get("format") != STATE_FORMAT or meta.get("version") != _STATE_VERSION:
             raise GraphStateError(f"{path}: not an {STATE_FORMAT} v{_STATE_VERSION} file")
-        if cfg is None:
-            try:
-                cfg = PoseGraphConfig(**meta["config"])
-            except TypeError as exc:
-                raise GraphStateError(f"{path}: saved config does not match: {exc}") from exc
-        self = cls(cfg, float(meta["stamp_tolerance_s"]))
+        data = check_state(path, meta, arrays, (_PENDING, _ACCEPTED, _REJECTED))
+        self = cls(saved_config(path, meta) if cfg is None else cfg,
+                   float(meta["stamp_tolerance_s"]))
         try:
-            n = len(data["stamps"])
-            self._stamps = [float(s) for s in data["stamps"]]
-            self._odom = list(np.asarray(data["odom"], dtype=np.float64))
-            self._path = (path_length(np.stack(self._odom)[:, :3, 3]).tolist()
-                          if self._odom else [])
-            estimate = np.asarray(data["estimate"], dtype=np.float64)
-            decisions = meta["decisions"]
-            for i in range(len(data["loop_stamp"])):
-                c = LoopCandidate(float(data["loop_stamp"][i]), int(data["loop_keyframe"][i]),
-                                  int(data["loop_db"][i]), *map(float, data["loop_xyz"][i]),
-                                  yaw=float(data["loop_yaw"][i]),
-                                  distance=float(data["loop_distance"][i]),
-                                  rank=int(data["loop_rank"][i]))
-                d = {k: (math.nan if v is None else v) for k, v in decisions[i].items()}
-                self._loops.append(LoopRecord(c, int(data["loop_keyframe"][i]),
-                                              int(data["loop_status"][i]), LoopDecision(**d)))
-            if len(self._odom) != n or estimate.shape != (n, 4, 4):
-                raise GraphStateError(f"{path}: arrays disagree in length")
-            for r in self._loops:
-                self._per_keyframe[r.keyframe] = self._per_keyframe.get(r.keyframe, 0) + 1
-        except (KeyError, IndexError, TypeError, PoseGraphError) as exc:
-            if isinstance(exc, GraphStateError):
-                raise
-            raise GraphStateError(f"{path}: corrupt graph state: {exc}") from exc
-        if n:
-            self._anchor = np.asarray(data["anchor"], dtype=np.float64)
-            self._restart(estimate)
+            self._loops = [_loop_record(data, i, d) for i, d in enumerate(meta["decisions"])]
+        except (TypeError, PoseGraphError) as exc:
+            raise GraphStateError(f"{path}: corrupt loop record: {exc}") from exc
+        self._stamps = data["stamps"].tolist()
+        self._odom = list(data["odom"])
+        self._path = path_length(data["odom"][:, :3, 3]).tolist() if self._odom else []
+        for r in self._loops:
+            self._per_keyframe[r.keyframe] = self._per_keyframe.get(r.keyframe, 0) + 1
+        if self._stamps:
+            self._anchor = data["anchor"]
+            try:
+                self._restart(data["estimate"])
+            except RuntimeError as exc:  # GTSAM's errors
+                raise GraphStateError(f"{path}: the saved graph cannot be rebuilt: "
+                                      f"{str(exc).splitlines()[0]}") from exc
         return self
+
+
+def _loop_record(data: dict[str, np.ndarray], i: int, decision: dict[str, object]
+                 ) -> LoopRecord:
+    """Loop ``i`` of a checked state (:func:`~lc2_core.posegraph.state_file.check_state`)."""
+    kf = int(data["loop_keyframe"][i])
+    c = LoopCandidate(float(data["loop_stamp"][i]), kf, int(data["loop_db"][i]),
+                      *map(float, data["loop_xyz"][i]), yaw=float(data["loop_yaw"][i]),
+                      distance=float(data["loop_distance"][i]), rank=int(data["loop_rank"][i]))
+    d = {k: (math.nan if v is None else v) for k, v in decision.items()}
+    return LoopRecord(c, kf, int(data["loop_status"][i]), LoopDecision(**d))

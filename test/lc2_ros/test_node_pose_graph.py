@@ -215,6 +215,29 @@ def test_corrupt_graph_file_is_one_clear_error(rclpy_context: Any, tmp_path: Pat
                       parameter_overrides=[Parameter("nodes.graph_path", value=str(path))])
 
 
+def test_graph_file_with_reversed_stamps_is_refused(rclpy_context: Any,
+                                                    tmp_path: Path) -> None:
+    """A readable graph.npz whose content is wrong (here: keyframe stamps reversed, which
+    loaded silently before) stops the node with one GraphStateError naming file and array."""
+    from lc2_core.config import PoseGraphConfig
+    from lc2_core.posegraph.errors import GraphStateError
+    from lc2_core.posegraph.online import OnlinePoseGraph
+
+    path = tmp_path / "graph.npz"
+    graph = OnlinePoseGraph(PoseGraphConfig())
+    for i in range(3):
+        graph.add_keyframe(float(i), yaw_matrix(0.0, (float(i), 0.0, 0.0)))
+    graph.save(path)
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["stamps"] = arrays["stamps"][::-1].copy()
+    with path.open("wb") as fh:
+        np.savez(fh, **arrays)
+    with pytest.raises(GraphStateError, match=f"{path}: stamps: not increasing"):
+        PoseGraphNode(context=rclpy_context,
+                      parameter_overrides=[Parameter("nodes.graph_path", value=str(path))])
+
+
 @pytest.mark.parametrize(("depth", "all_kept"), [(1000, True), (10, False)])
 def test_odometry_burst_while_the_node_is_busy(ros: Any, depth: int, all_kept: bool) -> None:
     """200 odometry samples published while the node does not spin (as during a long
