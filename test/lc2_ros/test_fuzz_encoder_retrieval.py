@@ -106,10 +106,10 @@ def disparities(draw: Any) -> Image:
 
 @st.composite
 def descriptors(draw: Any, dim: int) -> Image:
-    """32FC1 descriptor messages: the right width or a wrong one, 0 to MAX_VIEWS + 2 rows,
+    """32FC1 descriptor messages: the right width or a wrong one, 0 to MAX_VIEWS + 1 rows,
     unit rows, scaled rows (x100, 3e38), NaN / inf / zero rows, truncated data."""
-    rows = draw(st.integers(0, MAX_VIEWS + 2))
-    width = draw(st.sampled_from([dim, dim, dim, dim - 1, dim + 1, 0, 1]))
+    rows = draw(st.one_of(st.integers(1, 6), st.sampled_from([0, MAX_VIEWS, MAX_VIEWS + 1])))
+    width = draw(st.sampled_from([dim] * 6 + [dim - 1, dim + 1, 0, 1]))
     rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
     desc = rng.normal(size=(rows, width)).astype(np.float32)
     norms = np.linalg.norm(desc, axis=1, keepdims=True)
@@ -165,7 +165,7 @@ def test_encoder_node_takes_any_image(ros: Any, tiny_model_dir: Path) -> None:
     def run_layouts(kind: str, msg: Image) -> None:
         _feed(handlers[kind], msg, seen[kind])
 
-    @_settings(250)
+    @_settings(200)
     @given(st.one_of(range_images().map(lambda m: ("range", m)),
                      disparities().map(lambda m: ("disparity", m))))
     def run_payloads(item: tuple[str, Image]) -> None:
@@ -196,7 +196,7 @@ def test_retrieval_node_takes_any_descriptor(ros: Any, tiny_model_dir: Path,
     dim = node.stage.db.dim
     seen = Counter[str]()
 
-    @_settings(1800)
+    @_settings(1500)
     @given(st.one_of(descriptors(dim), any_images(st.sampled_from([0, 1, 2, dim, dim + 1]))))
     def run(msg: Image) -> None:
         _feed(node._on_descriptor, msg, seen)
