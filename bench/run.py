@@ -32,6 +32,7 @@ BENCHMARKS: dict[str, str] = {
     "model": "bench.bench_model:run",
     "bags": "bench.bench_bags:run",
     "db": "bench.bench_db:run",
+    "soak": "bench.bench_soak:run",
 }
 
 
