@@ -27,10 +27,11 @@ Reported, per phase (messages by the phase they were *published* in):
 * ``drops`` per node, and the process's resident memory (``rss_mb``) at the phase's end.
 
 ``recovery`` (in each phase after a burst): its odometry latency cut into 1 s windows (by
-publish time); ``recovered_after_s`` is the start of the first window from which every
-window's median stays within ``threshold_ms`` = max(2 x the baseline p50, the baseline
-p99, 5 ms) (baseline: ``before`` after its first 10 s of start-up); ``recovered`` is
-whether that happened within ``recover_within_s`` (10 s).
+publish time); ``recovered_after_s`` is the start of the first of 5 windows in a row whose
+medians are within ``threshold_ms`` = max(2 x the baseline p50, the baseline p99, 5 ms)
+(baseline: ``before`` after its first 10 s of start-up); ``recovered`` is whether that
+happened within ``recover_within_s`` (10 s); ``later_windows_over`` counts the windows over
+the threshold after that (load spikes of a shared machine, or a backlog that came back).
 """
 
 from __future__ import annotations
@@ -83,18 +84,23 @@ def _stats(values: list[float]) -> dict[str, float]:
 
 
 def recovery(sent: list[tuple[float, int]], answered: dict[int, float], burst_end: float,
-             threshold_ms: float, within_s: float, window_s: float = 1.0) -> dict[str, Any]:
-    """When the latency came back below ``threshold_ms`` after the burst, for good.
+             threshold_ms: float, within_s: float, window_s: float = 1.0, settle: int = 5
+             ) -> dict[str, Any]:
+    """When the latency came back below ``threshold_ms`` after the burst.
 
     Args:
         sent: (publish time, stamp) of every odometry message after the burst.
         answered: stamp -> receipt time of its corrected odometry (an unanswered message
             counts as infinitely late).
         burst_end: publish time of the first message after the burst.
+        settle: windows in a row within the threshold that make the recovery (one quiet
+            window in a draining backlog is not one; a load spike a minute later is
+            counted in ``later_windows_over`` instead).
 
     Returns:
-        ``recovered_after_s`` (None when never), ``recovered`` (within ``within_s``), the
-        threshold and the window medians (ms).
+        ``recovered_after_s`` (None when never), ``recovered`` (within ``within_s``),
+        ``later_windows_over`` (windows over the threshold after the recovery), the
+        threshold and the first 30 window medians (ms).
     """
     n_win = int(np.ceil((max(t for t, _ in sent) - burst_end + 1e-9) / window_s)) if sent else 0
     lat: list[list[float]] = [[] for _ in range(max(n_win, 1))]
@@ -103,12 +109,13 @@ def recovery(sent: list[tuple[float, int]], answered: dict[int, float], burst_en
         lat[w].append((answered[stamp] - t) * 1e3 if stamp in answered else np.inf)
     medians = [float(np.median(v)) if v else np.nan for v in lat]
     ok = [not (m > threshold_ms) for m in medians]  # an empty window does not break it
-    first = next((i for i in range(len(ok)) if all(ok[i:])), None)
+    first = next((i for i in range(len(ok)) if all(ok[i:i + settle])), None)
     after = None if first is None else first * window_s
     return {"threshold_ms": round(threshold_ms, 2), "recovered_after_s": after,
             "recover_within_s": within_s,
             "recovered": bool(after is not None and after <= within_s),
-            "window_median_ms": [round(m, 1) for m in medians[:30]]}
+            "later_windows_over": 0 if first is None else ok[first:].count(False),
+            "windows": len(medians), "window_median_ms": [round(m, 1) for m in medians[:30]]}
 
 
 def run(nominal_hz: float = 10.0, burst_factor: float = 5.0, speed: float = 1.5,
