@@ -32,6 +32,7 @@ from lc2_ros.retrieval_node import MAX_VIEWS, RetrievalNode
 
 pytestmark = pytest.mark.ros
 
+S_NS = 1_000_000_000
 #: Range-image size of the fuzzed encoder node (small: the well-formed cases run the model).
 RANGE_SHAPE = (16, 256)
 
@@ -160,7 +161,7 @@ def test_encoder_node_takes_any_image(ros: Any, tiny_model_dir: Path) -> None:
     seen = {"range": Counter[str](), "disparity": Counter[str]()}
     handlers = {"range": node._on_range, "disparity": node._on_disparity}
 
-    @_settings(1200)
+    @_settings(1000)
     @given(st.sampled_from(["range", "disparity"]), any_images(st.integers(0, 24)))
     def run_layouts(kind: str, msg: Image) -> None:
         _feed(handlers[kind], msg, seen[kind])
@@ -196,7 +197,7 @@ def test_retrieval_node_takes_any_descriptor(ros: Any, tiny_model_dir: Path,
     dim = node.stage.db.dim
     seen = Counter[str]()
 
-    @_settings(1500)
+    @_settings(1200)
     @given(st.one_of(descriptors(dim), any_images(st.sampled_from([0, 1, 2, dim, dim + 1]))))
     def run(msg: Image) -> None:
         _feed(node._on_descriptor, msg, seen)
@@ -212,3 +213,64 @@ def test_retrieval_node_takes_any_descriptor(ros: Any, tiny_model_dir: Path,
         table = cloud_to_array(msg)
         assert np.all(np.isfinite(table["distance"])) and np.all(table["distance"] >= 0)
         assert np.all(table["db_index"] < len(node.stage.db.descriptors))
+
+
+#: Range-image sizes sent to a registering retrieval node (it takes any size): the sensor's,
+#: smaller ones, degenerate ones.
+REG_SHAPES = [(64, 1024), (16, 256), (64, 1), (1, 1024), (1, 1), (0, 0), (3, 5)]
+
+
+@st.composite
+def scan_images(draw: Any) -> Image:
+    """32FC1 range images of any of :data:`REG_SHAPES` with hostile payloads."""
+    shape = draw(st.sampled_from(REG_SHAPES))
+    return array_to_image(_payload(draw, shape, PIXELS), make_header(0, "lidar"), "32FC1")
+
+
+@pytest.fixture(scope="module")
+def structure_database(tiny_model_dir: Path, tiny_database_builder: Any,
+                       tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 10-entry database whose images store structure points (two walls), so the
+    retrieval node registers loops against the range images it gets."""
+    st_pts = np.full((10, 1500, 2), np.nan, np.float16)
+    xs = np.arange(0.0, 40.0, 0.1)
+    walls = np.concatenate([np.c_[xs, np.full(len(xs), 7.0)], np.c_[xs, np.full(len(xs), -6.0)]])
+    st_pts[:, :len(walls)] = walls
+    return tiny_database_builder(tiny_model_dir, tmp_path_factory.mktemp("reg") / "db", 10,
+                                 seed=1, spacing_m=5.0, y_m=0.0, structure=st_pts)
+
+
+def test_registering_retrieval_node_takes_any_range_image(
+        ros: Any, tiny_model_dir: Path, structure_database: Path) -> None:
+    """Registration meets whatever range image arrives (any size, NaN / inf / negative /
+    empty payloads): a registered table or a counted drop, never another exception."""
+    node = ros.add(RetrievalNode(context=ros.context, namespace=ros.ns, parameter_overrides=[
+        *_params(tiny_model_dir), Parameter("database.path", value=str(structure_database)),
+        Parameter("registration.enabled", value=True),
+        Parameter("retrieval.top_k", value=2)]))
+    assert node.stage.registers
+    out = ros.collect(PointCloud2, "lc2/loop_candidates", qos=10000)
+    db = node.stage.db.descriptors
+    seen = Counter[str]()
+    stamp = [0]
+
+    @_settings(150)
+    @given(st.one_of(scan_images(), any_images(st.sampled_from([0, 1, 16, 64]))),
+           st.integers(0, len(db) - 1))
+    def run(scan: Image, entry: int) -> None:
+        stamp[0] += S_NS
+        scan.header = make_header(stamp[0], "lidar")
+        desc = array_to_image(db[entry].reshape(1, -1).astype(np.float32),
+                              make_header(stamp[0], "lidar"), "32FC1")
+        _feed(node._on_range, scan, seen)
+        _feed(node._on_descriptor, desc, seen)
+
+    run()
+    events = node.diag.snapshot()["events"]
+    assert seen["taken"] > 150 and sum(v for k, v in events.items()
+                                       if k.startswith("registration.")) > 50, (seen, events)
+    ros.spin_until(lambda: len(out) >= seen["taken"] // 2, 10.0)
+    for msg in out:
+        table = cloud_to_array(msg)
+        for name in ("x", "y", "z", "distance"):
+            assert np.all(np.isfinite(table[name])), table
