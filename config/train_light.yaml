@@ -6,12 +6,12 @@
 #   lc2 train --config config/train_light.yaml --data out/train_town_128 --out out/lc2-light
 # pooling 'gem' stops after phase 1 (GeM + psi-contrastive): in the runs we could afford on
 # 2 shared cores, phase 2 (NetVLAD + triplets; pooling: netvlad) lowered the cross-modal
-# recall. Phase 1 runs 64 epochs with a per-step cosine decay of the learning rate to 5 %
+# recall. Phase 1 runs with a per-step cosine decay of the learning rate to 5 %
 # (phase1_lr_final): the constant 1e-3 of the first recipe plateaued after 4 epochs and
-# drifted (16 constant epochs were worse than 8); with the decay 8 < 12 < 16 < 32 epochs on
-# the first, 1005-place training town (64 were worse there); on this 2007-place town 64
-# epochs beat 32 on the benchmark and the validation town (README). Keys not given here
-# keep their defaults (config/lc2.yaml, model and train).
+# drifted; with the decay, more epochs helped up to 64 on the version-1 input. The
+# version-2 model (camera-defined input frame) ran 48 epochs on one torch thread: on 2
+# cores shared with other jobs, two threads spun against each other (2 s per step against
+# 1 s). Keys not given here keep their defaults (config/lc2.yaml, model and train).
 model:
   variant: light
   input_height: 32

@@ -128,10 +128,11 @@ def disparity_input(disparity: np.ndarray, camera: CameraModel, frame: InputFram
 
 
 def view_rays(camera: CameraModel, frame: InputFrame, yaw_deg: float = 0.0,
-              supersample: int = 2) -> np.ndarray:
-    """(h*s, w*s, 3) unit rays, in the LiDAR frame, of the input grid's pixel centres for the
-    camera turned by ``yaw_deg`` (CCW, about its own vertical axis) -- the view a range crop
-    at that yaw offset shows."""
+              supersample: int = 1) -> np.ndarray:
+    """(h*s, w*s, 3) rays, in the LiDAR frame, through the input grid's pixel centres for
+    the camera turned by ``yaw_deg`` (CCW, about its own vertical axis) -- the view a range
+    crop at that yaw offset shows. Each ray has optical z 1 in the turned camera (a pinhole
+    ray ``(x, y, 1)``), so its length is the range per metre of z-depth."""
     h, w = frame.height * supersample, frame.width * supersample
     k = camera.K
     x = ((np.arange(w) + 0.5) / w * camera.width - k[0, 2]) / k[0, 0]
@@ -142,8 +143,7 @@ def view_rays(camera: CameraModel, frame: InputFrame, yaw_deg: float = 0.0,
     rot = np.array([[np.cos(psi), 0.0, -np.sin(psi)], [0.0, 1.0, 0.0],
                     [np.sin(psi), 0.0, np.cos(psi)]])
     opt = np.stack(np.broadcast_arrays(x[None, :], y[:, None], np.ones((1, 1))), axis=-1)
-    rays = (opt @ rot.T) @ np.asarray(camera.T_lidar_camera)[:3, :3].T
-    return rays  # not normalised: optical z of each ray is 1 (before the turn)
+    return (opt @ rot.T) @ np.asarray(camera.T_lidar_camera)[:3, :3].T
 
 
 @lru_cache(maxsize=256)
@@ -224,7 +224,7 @@ def range_inputs(range_image: np.ndarray, lidar: LidarModel, camera: CameraModel
     Args:
         range_image: (H, W) range in metres, 0 = no return, in the projection convention
             of :mod:`lc2_core.projection` for ``lidar`` (rows = its beams, or ``H`` uniform
-            rows over its FoV).
+            rows over its FoV); ranges beyond ``lidar.max_range_m`` count as no return.
         lidar: the sensor that made it.
         camera: the camera (intrinsics, ``T_lidar_camera``) whose view is rendered.
         frame: the input grid.
@@ -240,7 +240,10 @@ def range_inputs(range_image: np.ndarray, lidar: LidarModel, camera: CameraModel
     rng = np.asarray(range_image, dtype=np.float32)
     if rng.ndim != 2:
         raise ProjectionError(f"range image must be H x W, got shape {rng.shape}")
-    rng = np.where(np.isfinite(rng) & (rng > 0), rng, np.float32(0))
+    # returns beyond the sensor's range are not measurements (and keep 3e38 payloads out
+    # of the arithmetic)
+    rng = np.where(np.isfinite(rng) & (rng > 0) & (rng <= lidar.max_range_m), rng,
+                   np.float32(0))
     row_el = row_elevations(lidar, rng.shape[0])
     fov = (np.radians(lidar.fov_up_deg), np.radians(lidar.fov_down_deg))
     centre = np.asarray(camera.T_lidar_camera, dtype=np.float32)[:3, 3]

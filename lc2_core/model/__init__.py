@@ -5,8 +5,8 @@ Public API::
     model = build_model(cfg.model)           # untrained, seeded
     enc = model.range_encoder                # or model.disparity_encoder
     enc.encode(inputs)                       # (N, h, w) -> (N, dim) float32, L2-normalised
-    x = model.prepare_range(rng, hfov, yaw)  # range panorama -> network input (FoV crop)
-    x = model.prepare_disparity(disp)        # unscaled disparity -> network input
+    x = model.prepare_range(rng, lidar, cam, yaw)  # range image -> the camera's view
+    x = model.prepare_disparity(disp, cam)   # unscaled disparity -> network input
     save_model(model, dir); load_model(dir)  # safetensors + config.json (sha256-checked)
 """
 

@@ -2,8 +2,9 @@
 
 A *place* is one camera image of a session together with the LiDAR scan taken at the same
 instant (``image_scan_index``). It offers two views: the camera's disparity image and the
-range panorama, cropped to the camera FoV at the camera's yaw (the simultaneous pair) or at
-any of the paper's eight crop yaws. Each view has a ground-truth position and heading in
+scan rendered into the camera's view (:mod:`lc2_core.frame`) at the camera's heading (the
+simultaneous pair) or turned by any of the paper's eight crop yaws -- for the dataset's own
+LiDAR and for sensors cut from it (:mod:`lc2_core.train.augment`). Each view has a ground-truth position and heading in
 the map, which :func:`lc2_core.train.psi.psi_matrix` turns into the degree of similarity.
 """
 
