@@ -34,7 +34,7 @@ from lc2_core.errors import ProjectionError
 from lc2_core.projection import row_elevations
 from lc2_core.sensors import LidarModel
 
-__all__ = ["InputFrame", "camera_from_config", "disparity_input", "range_inputs",
+__all__ = ["InputFrame", "camera_from_config", "coverage", "disparity_input", "range_inputs",
            "view_rays"]
 
 _SAME_SURFACE = 0.1  # neighbours within 10 % of each other's range are one surface
@@ -102,13 +102,28 @@ def camera_from_config(cam: CameraConfig, scale: float = 1.0) -> CameraModel:
     return CameraModel(w, h, pinhole_intrinsics(w, h, cam.hfov_deg), t, float(cam.hfov_deg))
 
 
+def coverage(lidar: LidarModel, camera: CameraModel, frame: InputFrame,
+             yaw_deg: float = 0.0) -> np.ndarray:
+    """(h, w) bool: the input pixels whose ray, from the camera, lies inside the LiDAR's
+    vertical FoV -- what that LiDAR can show of the camera's view. A VLP-16 (+-15 deg)
+    covers the middle rows of the +-22.5 deg band (more towards the image's sides, where a
+    pinhole row spans lower elevations), an HDL-64E (+2 / -24.8 deg) the lower half."""
+    unit, _ = _unit_rays(camera, frame, yaw_deg)
+    el = np.arctan2(unit[:, 2], np.hypot(unit[:, 0], unit[:, 1]))
+    inside = (el <= np.radians(lidar.fov_up_deg)) & (el >= np.radians(lidar.fov_down_deg))
+    return inside.reshape(frame.height * _SUPERSAMPLE, frame.width * _SUPERSAMPLE)
+
+
 def disparity_input(disparity: np.ndarray, camera: CameraModel, frame: InputFrame,
-                    depth: DepthConfig | None = None) -> np.ndarray:
+                    depth: DepthConfig | None = None, lidar: LidarModel | None = None
+                    ) -> np.ndarray:
     """A camera's unscaled disparity (any resolution) to the network input.
 
     Cut the band's rows (zero-padded where the band leaves the image), resize averaging only
-    valid pixels, normalise by the median (scale-free,
-    :func:`~lc2_core.depth.normalised_disparity`).
+    valid pixels, keep what ``lidar`` covers (:func:`coverage`; all of it when ``None``),
+    normalise by the median (scale-free, :func:`~lc2_core.depth.normalised_disparity`).
+    Both branches then see the same pixels: a camera image shows the sky rows an HDL-64E
+    never sees, and a descriptor of them could not meet the scan's.
 
     Raises:
         ProjectionError: not a 2-D image.
@@ -124,6 +139,8 @@ def disparity_input(disparity: np.ndarray, camera: CameraModel, frame: InputFram
     if hi > lo:
         band[lo - t:hi - t] = img[lo:hi]
     small = resize_masked(band, frame.height, frame.width)
+    if lidar is not None:
+        small = np.where(coverage(lidar, camera, frame), small, np.float32(0))
     return normalised_disparity(small, depth, already_inverse=True)
 
 

@@ -294,7 +294,7 @@ class EncoderStage:
 
     def encode_disparity(self, disparity: np.ndarray) -> np.ndarray:
         """(H, W) unscaled camera disparity -> (D,) descriptor."""
-        x = self.model.prepare_disparity(disparity, self.camera)
+        x = self.model.prepare_disparity(disparity, self.camera, self.lidar)
         return self.model.disparity_encoder.encode(x[None])[0]
 
 
@@ -370,7 +370,7 @@ class RetrievalStage:
         from lc2_core.database import check_camera
 
         db = load_database(cfg.database.path, encoder=database_encoder_info(cfg))
-        check_camera(db, camera_from_config(cfg.camera))
+        check_camera(db, camera_from_config(cfg.camera), lidar_from_config(cfg.sensor))
         return db
 
     def reconfigure(self, cfg: Config, database: Database | None = None) -> None:

@@ -111,10 +111,11 @@ def source_camera(source: ImageSource, cfg: Config) -> Any:
 def _part(source: ImageSource, cfg: Config, desc: np.ndarray, geo: np.ndarray,
           names: list[str], structure: np.ndarray | None) -> PartData:
     from lc2_core.database.store import camera_record
+    from lc2_core.sensors import lidar_from_config
 
     return PartData(source.name, source.description, desc, geo, names, structure,
                     structure_params(source, cfg) if structure is not None else None,
-                    camera_record(source_camera(source, cfg)))
+                    camera_record(source_camera(source, cfg), lidar_from_config(cfg.sensor)))
 
 
 def encode_source(source: ImageSource, model: Any, cfg: Config, *,
@@ -133,9 +134,11 @@ def encode_source(source: ImageSource, model: Any, cfg: Config, *,
     from tqdm import tqdm
 
     from lc2_core.registration import stored_structure
+    from lc2_core.sensors import lidar_from_config
 
     cam = getattr(source, "camera", None)
     view = source_camera(source, cfg)
+    lidar = lidar_from_config(cfg.sensor)  # the LiDAR whose scans will query these images
     structure: list[np.ndarray] = []
     enc = model.disparity_encoder
     batch_size = cfg.database.batch_size
@@ -151,7 +154,7 @@ def encode_source(source: ImageSource, model: Any, cfg: Config, *,
             if cam is not None:
                 structure.append(stored_structure(disp, cam.K, cfg.registration,
                                                   cam.T_lidar_camera[:3, :3]))
-            batch.append(np.asarray(model.prepare_disparity(disp, view), dtype=np.float32))
+            batch.append(np.asarray(model.prepare_disparity(disp, view, lidar), dtype=np.float32))
             geotags.append(np.asarray(sample.geotag, dtype=np.float64))
             names.append(sample.name)
             if len(batch) == batch_size:

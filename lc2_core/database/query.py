@@ -59,16 +59,16 @@ def describe_files(model: Any, files: Sequence[Path], cfg: Config, *, kind: str 
         (len(files), D) float32 unit descriptors.
     """
     camera = camera_from_config(cfg.camera)
+    lidar = lidar_from_config(cfg.sensor)
     if kind == "range":
         enc = model.range_encoder
-        lidar = lidar_from_config(cfg.sensor)
         inputs = [model.prepare_range(read_image(f).astype(np.float32), lidar, camera,
                                       yaw_deg) for f in files]
     else:
         enc = model.disparity_encoder
         inputs = [model.prepare_disparity(to_disparity(Sample(read_image(f), np.zeros(8),
                                                               f.name), kind, cfg, plugin),
-                                          camera)
+                                          camera, lidar)
                   for f in files]
     bs = cfg.database.batch_size
     return np.concatenate([np.asarray(enc.encode(np.stack(inputs[i:i + bs])), np.float32)

@@ -149,8 +149,9 @@ class PartData:
             registration settings and the camera intrinsics).
         camera: the input geometry its descriptors were made for (recorded in the
             manifest, checked against the range queries' camera by :func:`check_camera`):
-            ``{"width", "height", "K", "R_lidar_camera"}`` of the camera whose images the
-            disparity encoder saw.
+            ``{"width", "height", "K", "R_lidar_camera", "lidar", "lidar_fov_deg"}``: the
+            camera whose images the disparity encoder saw and the LiDAR whose coverage
+            they were cut to (:func:`camera_record`).
     """
 
     name: str
@@ -354,7 +355,8 @@ _FILE_KEYS = {"sha256": str, "bytes": int}
 _NPY_KEYS = {**_FILE_KEYS, "dtype": str, "shape": list}
 _PART_KEYS = {"name": str, "source": str, "count": int, "files": dict}
 _INDEX_KEYS = {"kind": str, "file": str, "params": dict}
-_CAMERA_KEYS = {"width": int, "height": int, "K": list, "R_lidar_camera": list}
+_CAMERA_KEYS = {"width": int, "height": int, "K": list, "R_lidar_camera": list,
+                "lidar": str, "lidar_fov_deg": list}
 #: index kind -> the search parameter :func:`~lc2_core.database.search.read_index_file` sets.
 _INDEX_PARAM = {"ivf": "nprobe", "hnsw": "ef_search"}
 
@@ -429,30 +431,39 @@ def _check_camera_record(mpath: Path, where: str, rec: Any) -> None:
             arr = np.zeros(0)
         if arr.shape != (3, 3) or not np.isfinite(arr).all():
             raise DatabaseError(f"{mpath}: {where}: {key} must be a 3 x 3 matrix of numbers")
+    fov = rec["lidar_fov_deg"]
+    if (len(fov) != 2 or not all(isinstance(v, int | float) and not isinstance(v, bool)
+                                 and math.isfinite(v) for v in fov)):
+        raise DatabaseError(f"{mpath}: {where}: lidar_fov_deg must be [top, bottom] degrees")
     if rec["width"] <= 0 or rec["height"] <= 0:
         raise DatabaseError(f"{mpath}: {where}: width and height must be positive")
 
 
-def camera_record(camera: Any) -> dict[str, Any]:
-    """The manifest's record of a camera (a :class:`~lc2_core.dataset.CameraModel`): image
-    size, intrinsics and rotation in the LiDAR frame -- what the input frame depends on."""
+def camera_record(camera: Any, lidar: Any) -> dict[str, Any]:
+    """The manifest's record of the input geometry: the camera's image size, intrinsics and
+    rotation in the LiDAR frame (a :class:`~lc2_core.dataset.CameraModel`), and the vertical
+    FoV of the LiDAR (a :class:`~lc2_core.sensors.LidarModel`) whose coverage the disparity
+    inputs were cut to."""
     return {"width": int(camera.width), "height": int(camera.height),
             "K": np.asarray(camera.K, dtype=np.float64).tolist(),
             "R_lidar_camera": np.asarray(camera.T_lidar_camera,
-                                         dtype=np.float64)[:3, :3].tolist()}
+                                         dtype=np.float64)[:3, :3].tolist(),
+            "lidar": str(lidar.name),
+            "lidar_fov_deg": [float(lidar.fov_up_deg), float(lidar.fov_down_deg)]}
 
 
-def check_camera(db: Database, camera: Any, *, rel_tol: float = 0.02,
+def check_camera(db: Database, camera: Any, lidar: Any, *, rel_tol: float = 0.02,
                  angle_tol_deg: float = 1.0) -> None:
-    """Refuse a database whose parts were made for another camera geometry than
-    ``camera`` (the one range queries are rendered for): intrinsics relative to the image
-    size within ``rel_tol``, mounting rotation within ``angle_tol_deg``. Parts without a
-    record (older databases) are not checked.
+    """Refuse a database whose parts were made for another input geometry than the range
+    queries' (``camera``, rendered from scans of ``lidar``): intrinsics relative to the
+    image size within ``rel_tol``, mounting rotation within ``angle_tol_deg``, the LiDAR's
+    vertical FoV (the coverage the images were cut to) within ``angle_tol_deg``. Parts
+    without a record (older databases) are not checked.
 
     Raises:
         CameraMismatchError: naming the part and what differs.
     """
-    want = camera_record(camera)
+    want = camera_record(camera, lidar)
     wk = np.asarray(want["K"]) / [[want["width"]], [want["height"]], [1.0]]
     wr = np.asarray(want["R_lidar_camera"])
     for part in db.manifest["parts"]:
@@ -474,6 +485,15 @@ def check_camera(db: Database, camera: Any, *, rel_tol: float = 0.02,
                 f"{db.path}: part {part['name']!r} was built from a camera mounted "
                 f"{angle:.1f} deg away from the configured one (camera.yaw_deg, pitch_deg, "
                 f"roll_deg): set camera.* to the database's camera")
+        fov = np.asarray(rec["lidar_fov_deg"], dtype=np.float64)
+        if np.abs(fov - want["lidar_fov_deg"]).max() > angle_tol_deg:
+            raise CameraMismatchError(
+                f"{db.path}: part {part['name']!r} was built for a LiDAR seeing "
+                f"{fov[0]:+.1f} / {fov[1]:+.1f} deg ({rec['lidar']}), but the configured "
+                f"sensor {want['lidar']} sees {want['lidar_fov_deg'][0]:+.1f} / "
+                f"{want['lidar_fov_deg'][1]:+.1f} deg: its images were cut to what that LiDAR "
+                f"covers; rebuild the database for this sensor (lc2 db build with this "
+                f"sensor.* config)")
 
 
 def _check_encoder(man: Mapping[str, Any], path: Path, expected: EncoderInfo) -> None:

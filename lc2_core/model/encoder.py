@@ -250,10 +250,12 @@ class LC2Model(nn.Module):
         return range_inputs(img, lidar, camera, self.frame,
                             crop_offsets_deg(count, jitter_deg) + yaw_deg, self.depth)
 
-    def prepare_disparity(self, disparity: np.ndarray, camera: CameraModel) -> np.ndarray:
+    def prepare_disparity(self, disparity: np.ndarray, camera: CameraModel,
+                          lidar: LidarModel | None = None) -> np.ndarray:
         """A camera's unscaled disparity (any resolution; 0 / NaN = invalid) to the network
-        input: the band's rows, resized without blending holes, median-normalised
-        (:func:`lc2_core.frame.disparity_input`).
+        input: the band's rows, resized without blending holes, cut to what ``lidar`` covers
+        of the view (the LiDAR whose scans will query it; all when ``None``),
+        median-normalised (:func:`lc2_core.frame.disparity_input`).
 
         Raises:
             ModelError: not a 2-D image.
@@ -261,7 +263,7 @@ class LC2Model(nn.Module):
         img = np.asarray(disparity, dtype=np.float32)
         if img.ndim != 2:
             raise ModelError(f"prepare_disparity expects an (H, W) image, got {img.shape}")
-        return disparity_input(img, camera, self.frame, self.depth)
+        return disparity_input(img, camera, self.frame, self.depth, lidar)
 
 
 def build_model(cfg: ModelConfig | None = None, depth: DepthConfig | None = None, *,

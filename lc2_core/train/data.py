@@ -4,8 +4,9 @@ A *place* is one camera image of a session together with the LiDAR scan taken at
 instant (``image_scan_index``). It offers two views: the camera's disparity image and the
 scan rendered into the camera's view (:mod:`lc2_core.frame`) at the camera's heading (the
 simultaneous pair) or turned by any of the paper's eight crop yaws -- for the dataset's own
-LiDAR and for sensors cut from it (:mod:`lc2_core.train.augment`). Each view has a ground-truth position and heading in
-the map, which :func:`lc2_core.train.psi.psi_matrix` turns into the degree of similarity.
+LiDAR and for sensors cut from it (:mod:`lc2_core.train.augment`), the camera view cut to
+what that sensor covers. Each view has a ground-truth position and heading in the map, which
+:func:`lc2_core.train.psi.psi_matrix` turns into the degree of similarity.
 """
 
 from __future__ import annotations
@@ -39,13 +40,14 @@ class Places:
         image: (P,) image index in its session; scan: (P,) scan index.
         cam_xy, cam_yaw: camera ground-truth position (P, 2) and viewing heading (P,), rad.
         lidar_xy, lidar_yaw: LiDAR ground-truth position (P, 2) and heading (P,), rad.
-        disparity: (P, h, w) float16 network inputs of the camera views.
+        disparity_variants: (P, V, h, w) float16 network inputs of the camera views, cut to
+            what each of the V sensors covers (:func:`lc2_core.frame.coverage`).
         variants: (P, V, C, h, w) float16 network inputs of the range crops at
             ``crop_yaw_deg`` (relative to the camera yaw; crop 0 is the simultaneous one),
             for V sensors (variant 0 = the dataset's own LiDAR, the others drawn by
             :func:`lc2_core.train.augment.random_table`).
-        ranges: (P, C, h, w) the variant in use per place (:meth:`draw_sensors`; the
-            dataset's own LiDAR until then).
+        ranges: (P, C, h, w) and disparity: (P, h, w): the variant in use per place
+            (:meth:`draw_sensors`; the dataset's own LiDAR until then).
         crop_yaw_deg: (C,) crop yaw offsets.
         camera_yaw_deg: the camera's yaw in the LiDAR frame; hfov_deg: its FoV.
     """
@@ -57,15 +59,16 @@ class Places:
     cam_yaw: np.ndarray
     lidar_xy: np.ndarray
     lidar_yaw: np.ndarray
-    disparity: np.ndarray
+    disparity_variants: np.ndarray
     variants: np.ndarray
     crop_yaw_deg: np.ndarray
     camera_yaw_deg: float
     hfov_deg: float
     ranges: np.ndarray = field(init=False)
+    disparity: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
-        self.ranges = self.variants[:, 0]
+        self.own_sensor()
 
     def __len__(self) -> int:
         return int(self.image.shape[0])
@@ -76,10 +79,12 @@ class Places:
         if v > 1:
             pick = rng.integers(v, size=len(self))
             self.ranges = self.variants[np.arange(len(self)), pick]
+            self.disparity = self.disparity_variants[np.arange(len(self)), pick]
 
     def own_sensor(self) -> None:
         """Use the dataset's own LiDAR for every place (evaluation)."""
         self.ranges = self.variants[:, 0]
+        self.disparity = self.disparity_variants[:, 0]
 
     def range_view_yaw(self, place: np.ndarray, crop: np.ndarray) -> np.ndarray:
         """Map heading (rad) of range crop ``crop`` of each ``place``."""
@@ -114,7 +119,7 @@ def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int
     offsets = crop_offsets_deg(crops, jitter_deg)
     cols: dict[str, list[np.ndarray]] = {k: [] for k in (
         "session", "image", "scan", "cam_xy", "cam_yaw", "lidar_xy", "lidar_yaw",
-        "disparity", "variants")}
+        "disparity_variants", "variants")}
     rng = np.random.default_rng(seed)
     for name in sessions:
         s = ds.session(name)
@@ -130,14 +135,17 @@ def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int
             idx = idx[np.linspace(0, idx.size - 1, max_places).round().astype(int)]
         disp, ranges = [], []
         for i in tqdm(idx, desc=f"prepare {name}", disable=not progress, leave=False):
-            disp.append(model.prepare_disparity(np.asarray(s.disparity[i]), ds.camera))
+            image = np.asarray(s.disparity[i])
             pano = np.asarray(s.range_images[s.image_scan_index[i]], dtype=np.float32)
             views = [model.prepare_range_crops(pano, ds.lidar, ds.camera, crops, jitter_deg)]
+            cams = [model.prepare_disparity(image, ds.camera, ds.lidar)]
             for _ in range(sensor_variants - 1):
                 sub, lidar = subsample(pano, ds.lidar, random_table(rng))
                 views.append(model.prepare_range_crops(sub, lidar, ds.camera, crops,
                                                        jitter_deg))
+                cams.append(model.prepare_disparity(image, ds.camera, lidar))
             ranges.append(views)
+            disp.append(cams)
         h, w = model.input_shape
         cols["session"].append(np.full(idx.size, name, dtype=object).astype(str))
         cols["image"].append(idx)
@@ -148,7 +156,8 @@ def load_places(ds: Dataset, sessions: list[str], model: LC2Model, *, crops: int
         cols["cam_yaw"].append(np.arctan2(fwd[:, 1], fwd[:, 0]))
         cols["lidar_xy"].append(lid[idx, :2, 3])
         cols["lidar_yaw"].append(yaw_of(lid[idx]))
-        cols["disparity"].append(np.asarray(disp, dtype=np.float16).reshape(-1, h, w))
+        cols["disparity_variants"].append(np.asarray(disp, dtype=np.float16).reshape(
+            -1, sensor_variants, h, w))
         cols["variants"].append(np.asarray(ranges, dtype=np.float16).reshape(
             -1, sensor_variants, offsets.size, h, w))
     out = {k: np.concatenate(v) for k, v in cols.items()}

@@ -118,3 +118,24 @@ def test_disparity_band_rows_and_padding() -> None:
     t_full, b_full = FRAME.band_rows(CAM, 256)
     t_half, b_half = FRAME.band_rows(CAM, 128)
     assert t_half == pytest.approx(t_full / 2) and b_half == pytest.approx(b_full / 2)
+
+
+@pytest.mark.parametrize("name", ["os1-64", "vlp-16", "hdl-64e"])
+def test_coverage_is_the_lidars_fov_and_cuts_the_camera_input(name: str) -> None:
+    from lc2_core.frame import coverage
+
+    lidar = TABLES[name]
+    mask = coverage(lidar, CAM, FRAME)
+    rows = np.flatnonzero(mask[:, 63:65].all(axis=1))  # the centre columns
+    want_top = max(_row_of(lidar.fov_up_deg), 0.0)
+    want_bottom = min(_row_of(lidar.fov_down_deg), FRAME.height)
+    assert abs(rows.min() - want_top) <= 1.0 and abs(rows.max() + 1 - want_bottom) <= 1.0
+    # the camera input keeps exactly the covered pixels of a fully valid image
+    disp = np.ones((256, 320), dtype=np.float32)
+    x = disparity_input(disp, CAM, FRAME, lidar=lidar)
+    np.testing.assert_array_equal(x > 0, mask)
+    # and the scan of a wall filling the view is valid where the mask says (the LiDAR's
+    # own beams cover the same rows)
+    wall = _wall(lidar, lidar.columns, 80.0)
+    r = range_inputs(wall, lidar, CAM, FRAME, [0.0])[0]
+    assert ((r > 0) == mask).mean() > 0.97

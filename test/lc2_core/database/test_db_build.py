@@ -78,12 +78,18 @@ def test_db_build_from_dataset_session_and_append(tmp_path: Path, model, make_da
     # the input geometry is recorded, and range queries for another camera are refused
     np.testing.assert_allclose(part["camera"]["K"], cam.K)
     assert (part["camera"]["width"], part["camera"]["height"]) == (64, 48)
-    check_camera(db, DS_CAM)
-    check_camera(db, camera_from_config(CameraConfig(width=640, height=480)))  # same, 10x
+    assert part["camera"]["lidar"] == "os1-64"  # CFG's sensor: the queries' LiDAR
+    os1 = preset("os1-64")
+    check_camera(db, DS_CAM, os1)
+    check_camera(db, camera_from_config(CameraConfig(width=640, height=480)), os1)  # 10x
     with pytest.raises(CameraMismatchError, match="intrinsics"):
-        check_camera(db, camera_from_config(CameraConfig(width=64, height=48, hfov_deg=60.0)))
+        check_camera(db, camera_from_config(CameraConfig(width=64, height=48, hfov_deg=60.0)),
+                     os1)
     with pytest.raises(CameraMismatchError, match=r"mounted 90\.0 deg away"):
-        check_camera(db, camera_from_config(CameraConfig(width=64, height=48, yaw_deg=90.0)))
+        check_camera(db, camera_from_config(CameraConfig(width=64, height=48, yaw_deg=90.0)),
+                     os1)
+    with pytest.raises(CameraMismatchError, match="rebuild the database for this sensor"):
+        check_camera(db, DS_CAM, preset("hdl-64e"))
     db = load_database(tmp_path / "db", encoder=model)
     db, _ = append_source(tmp_path / "db", DatasetSource(tmp_path / "ds", "day3"), model, CFG,
                           progress=False)

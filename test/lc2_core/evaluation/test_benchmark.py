@@ -13,7 +13,7 @@ def _places(xy: list[tuple[float, float]], yaw_deg: list[float]) -> Places:
     z = np.zeros(n)
     return Places(session=np.array(["s"] * n), image=np.arange(n), scan=np.arange(n),
                   cam_xy=np.asarray(xy, float), cam_yaw=z, lidar_xy=np.asarray(xy, float),
-                  lidar_yaw=np.radians(yaw_deg), disparity=np.zeros((n, 2, 2)),
+                  lidar_yaw=np.radians(yaw_deg), disparity_variants=np.zeros((n, 1, 2, 2)),
                   variants=np.zeros((n, 1, 1, 2, 2)), crop_yaw_deg=np.zeros(1),
                   camera_yaw_deg=0.0, hfov_deg=90.0)
 

@@ -67,13 +67,17 @@ def test_sensor_variants_are_drawn_per_place(tiny_town: Path) -> None:
     places = load_places(ds, ds.sessions, model, crops=2, sensor_variants=3, seed=1,
                          progress=False)
     assert places.variants.shape == (72, 3, 2, 16, 32)
+    assert places.disparity_variants.shape == (72, 3, 16, 32)
     np.testing.assert_array_equal(places.ranges, places.variants[:, 0])
+    # each camera view is cut to what its sensor covers, so a drawn sensor sees less of it
+    assert (places.disparity_variants[:, 1:] > 0).mean() < (places.disparity > 0).mean()
     # drawn sensors see fewer pixels than the dataset's own (a subset of its rows)
     own = (places.variants[:, 0] > 0).mean()
     drawn = (places.variants[:, 1:] > 0).mean()
     assert drawn < own
     places.draw_sensors(np.random.default_rng(0))
     assert not np.array_equal(places.ranges, places.variants[:, 0])
+    assert not np.array_equal(places.disparity, places.disparity_variants[:, 0])
     places.own_sensor()
     np.testing.assert_array_equal(places.ranges, places.variants[:, 0])
 
