@@ -134,7 +134,9 @@ class ModelConfig:
         [22.5, -22.5], "Elevation band (top, bottom) of the network input in the camera "
         "frame, degrees: both encoders see these rows, whatever the LiDAR (rows it does not "
         "see are invalid). A trained model's own band replaces this.")
-    weights: str = _p("", "Model directory (safetensors + JSON); '' = the shipped model.")
+    weights: str = _p("", "Model directory (safetensors + JSON) or a shipped model's name: "
+                      "lc2-light (the default, '') or lc2-light-any (any LiDAR: the "
+                      "camera-defined input frame, docs/generalisation.md).")
     inference: str = _p("auto", "Inference path: auto, eager, bf16 or onnx.",
                         choices=("auto", "eager", "bf16", "onnx"))
     device: str = _p("auto", "auto (CUDA when present), cpu or cuda.",

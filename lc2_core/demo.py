@@ -133,10 +133,10 @@ def cached_database(cfg: Config, dataset: Path, session: str, cache_dir: str | P
     """
     from lc2_core.database.build import build_database
     from lc2_core.database.sources import DatasetSource
-    from lc2_core.model import default_model_path, load_model, read_model_config
+    from lc2_core.model import load_model, model_path, read_model_config
     from lc2_core.registration import STRUCTURE_KEYS
 
-    model_dir = Path(cfg.model.weights) if cfg.model.weights else default_model_path()
+    model_dir = model_path(cfg.model.weights)
     meta = read_model_config(model_dir)
     key = cache_key({"dataset": dataset.name, "session": session,
                      "weights": meta.get("weights_sha256"),

@@ -31,7 +31,7 @@ from lc2_core.config import CameraConfig, DepthConfig
 from lc2_core.dataset import CameraModel
 from lc2_core.depth import normalised_disparity, pinhole_intrinsics, resize_masked
 from lc2_core.errors import ProjectionError
-from lc2_core.projection import row_elevations
+from lc2_core.projection import crop_fov, row_elevations
 from lc2_core.sensors import LidarModel
 
 __all__ = ["InputFrame", "camera_from_config", "coverage", "disparity_input", "range_inputs",
@@ -53,17 +53,29 @@ class InputFrame:
         height, width: input size, pixels.
         band_deg: (top, bottom) elevation of the grid's top and bottom edges at the image's
             centre column, degrees in the camera frame (top > bottom).
+        kind: ``camera`` (this module's frame, model version 2) or ``lidar``: the paper's
+            input of version-1 models, where a range crop is the panorama's columns in the
+            camera's FoV with all the LiDAR's rows, and the camera image is cut to
+            ``disparity_rows`` (the fractions of its rows that the training LiDAR saw).
+        disparity_rows: ``lidar`` frames only: (top, bottom) fractions, 0 <= top < bottom <= 1.
     """
 
     height: int
     width: int
     band_deg: tuple[float, float] = (22.5, -22.5)
+    kind: str = "camera"
+    disparity_rows: tuple[float, float] = (0.0, 1.0)
 
     def __post_init__(self) -> None:
         top, bottom = self.band_deg
         if not (-90.0 < bottom < top < 90.0):
             raise ProjectionError(f"input band must satisfy -90 < bottom < top < 90 deg, got "
                                   f"{self.band_deg}")
+        if self.kind not in ("camera", "lidar"):
+            raise ProjectionError(f"input frame kind must be camera or lidar, got {self.kind!r}")
+        if not 0.0 <= self.disparity_rows[0] < self.disparity_rows[1] <= 1.0:
+            raise ProjectionError(f"disparity_rows must satisfy 0 <= top < bottom <= 1, got "
+                                  f"{self.disparity_rows}")
         if self.height < 1 or self.width < 1:
             raise ProjectionError(f"input size must be positive, got {self.height} x "
                                   f"{self.width}")
@@ -123,7 +135,8 @@ def disparity_input(disparity: np.ndarray, camera: CameraModel, frame: InputFram
     valid pixels, keep what ``lidar`` covers (:func:`coverage`; all of it when ``None``),
     normalise by the median (scale-free, :func:`~lc2_core.depth.normalised_disparity`).
     Both branches then see the same pixels: a camera image shows the sky rows an HDL-64E
-    never sees, and a descriptor of them could not meet the scan's.
+    never sees, and a descriptor of them could not meet the scan's. A ``lidar`` frame
+    (version-1 models) keeps its ``disparity_rows`` instead.
 
     Raises:
         ProjectionError: not a 2-D image.
@@ -132,6 +145,11 @@ def disparity_input(disparity: np.ndarray, camera: CameraModel, frame: InputFram
     if img.ndim != 2:
         raise ProjectionError(f"disparity must be an (H, W) image, got shape {img.shape}")
     img = np.where(np.isfinite(img) & (img > 0), img, np.float32(0))
+    if frame.kind == "lidar":
+        t = round(frame.disparity_rows[0] * img.shape[0])
+        b = max(t + 1, round(frame.disparity_rows[1] * img.shape[0]))
+        small = resize_masked(img[t:b], frame.height, frame.width)
+        return normalised_disparity(small, depth, already_inverse=True)
     top, bottom = frame.band_rows(camera, img.shape[0])
     t, b = round(top), max(round(top) + 1, round(bottom))
     band = np.zeros((b - t, img.shape[1]), dtype=np.float32)
@@ -233,6 +251,19 @@ def _lookup(range_image: np.ndarray, row_el: np.ndarray, lidar_fov: tuple[float,
     return np.where(inside & (den >= 0.5), out, np.float32(0))
 
 
+def _lidar_frame_inputs(rng: np.ndarray, camera: CameraModel, frame: InputFrame,
+                        yaws_deg: np.ndarray | list[float], depth: DepthConfig | None
+                        ) -> np.ndarray:
+    """Version-1 inputs: the panorama's columns in the camera's horizontal FoV at its yaw
+    plus each offset, every row of the LiDAR, resized without blending holes."""
+    fwd = np.asarray(camera.T_lidar_camera, dtype=np.float64)[:3, 2]
+    yaw0 = float(np.degrees(np.arctan2(fwd[1], fwd[0])))
+    img = np.where(np.isfinite(rng), rng, np.float32(0))
+    crops = [resize_masked(crop_fov(img, camera.hfov_deg, yaw0 + float(yaw)), frame.height,
+                           frame.width) for yaw in np.asarray(yaws_deg, dtype=np.float64).ravel()]
+    return normalised_disparity(np.stack(crops), depth)
+
+
 def range_inputs(range_image: np.ndarray, lidar: LidarModel, camera: CameraModel,
                  frame: InputFrame, yaws_deg: np.ndarray | list[float],
                  depth: DepthConfig | None = None) -> np.ndarray:
@@ -257,6 +288,8 @@ def range_inputs(range_image: np.ndarray, lidar: LidarModel, camera: CameraModel
     rng = np.asarray(range_image, dtype=np.float32)
     if rng.ndim != 2:
         raise ProjectionError(f"range image must be H x W, got shape {rng.shape}")
+    if frame.kind == "lidar":
+        return _lidar_frame_inputs(rng, camera, frame, yaws_deg, depth)
     # returns beyond the sensor's range are not measurements (and keep 3e38 payloads out
     # of the arithmetic)
     rng = np.where(np.isfinite(rng) & (rng > 0) & (rng <= lidar.max_range_m), rng,

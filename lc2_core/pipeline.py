@@ -65,7 +65,6 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -251,8 +250,7 @@ class EncoderStage:
         from lc2_core.model import load_model
 
         self._cfg = cfg
-        weights = Path(cfg.model.weights) if cfg.model.weights else None
-        self.model = model if model is not None else load_model(weights, cfg.model)
+        self.model = model if model is not None else load_model(cfg.model.weights, cfg.model)
         self.lidar = lidar_from_config(cfg.sensor)
         self.camera = camera_from_config(cfg.camera)
 
@@ -316,9 +314,9 @@ def database_encoder_info(cfg: Config) -> EncoderInfo:
         ModelError: the model directory or its config cannot be read.
     """
     from lc2_core.database import EncoderInfo
-    from lc2_core.model import ModelError, default_model_path, read_model_config
+    from lc2_core.model import ModelError, model_path, read_model_config
 
-    directory = Path(cfg.model.weights) if cfg.model.weights else default_model_path()
+    directory = model_path(cfg.model.weights)
     meta = read_model_config(directory)
     try:
         enc = meta["encoders"]["disparity"]

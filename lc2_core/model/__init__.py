@@ -21,7 +21,13 @@ from lc2_core.model.encoder import (
     pick_device,
 )
 from lc2_core.model.errors import EvaluationError, ModelError, TrainError
-from lc2_core.model.io import default_model_path, load_model, read_model_config, save_model
+from lc2_core.model.io import (
+    default_model_path,
+    load_model,
+    model_path,
+    read_model_config,
+    save_model,
+)
 
 __all__ = [
     "MODALITIES",
@@ -34,6 +40,7 @@ __all__ = [
     "crop_offsets_deg",
     "default_model_path",
     "load_model",
+    "model_path",
     "pick_device",
     "read_model_config",
     "save_model",

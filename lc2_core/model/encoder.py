@@ -186,7 +186,9 @@ class LC2Model(nn.Module):
     """The two branches and the preprocessing that feeds them.
 
     Both branches see the camera-defined input frame of :mod:`lc2_core.frame`: the camera's
-    horizontal FoV over a fixed elevation band (``cfg.input_band_deg``), whatever the LiDAR.
+    horizontal FoV over a fixed elevation band (``cfg.input_band_deg``), whatever the LiDAR
+    (``frame_kind`` camera); version-1 models loaded from disk keep the paper's LiDAR-row
+    input (``frame_kind`` lidar, with their ``disparity_rows``).
 
     Attributes:
         cfg: the model section it was built from.
@@ -196,7 +198,8 @@ class LC2Model(nn.Module):
     """
 
     def __init__(self, cfg: ModelConfig, depth: DepthConfig | None = None, *,
-                 name: str | None = None) -> None:
+                 name: str | None = None, frame_kind: str = "camera",
+                 disparity_rows: tuple[float, float] = (0.0, 1.0)) -> None:
         super().__init__()
         self.cfg = cfg
         self.depth = depth or DepthConfig()
@@ -205,9 +208,10 @@ class LC2Model(nn.Module):
         if len(band) != 2:
             raise ModelError(f"model.input_band_deg must be [top, bottom], got {band}")
         try:
-            self.frame = InputFrame(cfg.input_height, cfg.input_width, band)  # type: ignore[arg-type]
+            self.frame = InputFrame(cfg.input_height, cfg.input_width, band,  # type: ignore[arg-type]
+                                    frame_kind, tuple(disparity_rows))  # type: ignore[arg-type]
         except ProjectionError as exc:
-            raise ModelError(f"model.input_band_deg: {exc}") from exc
+            raise ModelError(f"model input frame: {exc}") from exc
         self.range_encoder = Encoder(cfg, "range", self.name)
         self.disparity_encoder = Encoder(cfg, "disparity", self.name)
 
@@ -267,13 +271,16 @@ class LC2Model(nn.Module):
 
 
 def build_model(cfg: ModelConfig | None = None, depth: DepthConfig | None = None, *,
-                name: str | None = None) -> LC2Model:
+                name: str | None = None, frame_kind: str = "camera",
+                disparity_rows: tuple[float, float] = (0.0, 1.0)) -> LC2Model:
     """An untrained model, seeded with ``cfg.seed`` (equal seeds -> equal weights).
 
     Args:
         cfg: model section (variant, pooling, clusters, pca_dim, input size, ...).
         depth: disparity-domain settings; defaults when ``None``.
         name: model name; default ``lc2-<variant>``.
+        frame_kind, disparity_rows: the input frame (:class:`lc2_core.frame.InputFrame`);
+            new models use the camera-defined one.
     """
     cfg = cfg or ModelConfig()
     if cfg.threads > 0:
@@ -281,7 +288,8 @@ def build_model(cfg: ModelConfig | None = None, depth: DepthConfig | None = None
     gen_state = torch.random.get_rng_state()
     torch.manual_seed(cfg.seed)
     try:
-        model = LC2Model(cfg, depth, name=name)
+        model = LC2Model(cfg, depth, name=name, frame_kind=frame_kind,
+                         disparity_rows=disparity_rows)
     finally:
         torch.random.set_rng_state(gen_state)
     model.eval()

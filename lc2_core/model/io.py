@@ -2,16 +2,17 @@
 
 A model directory holds exactly::
 
-    config.json        {"format": "lc2-model", "version": 2, "name", "model": {...},
-                        "depth": {...},
+    config.json        {"format": "lc2-model", "version": 2 (1), "name", "model": {...},
+                        "depth": {...}, ("disparity_rows": [top, bottom] in version 1),
                         "weights_file": "model.safetensors", "weights_sha256",
                         "encoders": {"range": {"dim", "sha256"}, "disparity": {...}},
                         "training": {...free-form provenance}}
     model.safetensors  tensors named ``range.<param>`` and ``disparity.<param>``
 
 Nothing is ever unpickled: anything but safetensors is refused. Version 2 models see the
-camera-defined input frame (``model.input_band_deg``, :mod:`lc2_core.frame`); version 1 saw
-the LiDAR's own rows and is refused with a message saying so.
+camera-defined input frame (``model.input_band_deg``, :mod:`lc2_core.frame`); version 1
+models see the paper's input (the LiDAR's own rows, the camera cut to ``disparity_rows``)
+and are loaded with that frame.
 """
 
 from __future__ import annotations
@@ -30,8 +31,8 @@ from lc2_core.io import atomic_open, atomic_write_json
 from lc2_core.model.encoder import LC2Model, build_model, pick_device
 from lc2_core.model.errors import ModelError
 
-__all__ = ["FORMAT", "VERSION", "WEIGHTS_FILE", "default_model_path", "load_model", "model_state",
-           "read_model_config", "save_model"]
+__all__ = ["FORMAT", "PACKAGED", "VERSION", "WEIGHTS_FILE", "default_model_path", "load_model",
+           "model_path", "model_state", "read_model_config", "save_model"]
 
 FORMAT = "lc2-model"
 WEIGHTS_FILE = "model.safetensors"
@@ -42,9 +43,24 @@ _ARCH_KEYS = ("variant", "pooling", "clusters", "pca_dim", "input_height", "inpu
 VERSION = 2
 
 
+PACKAGED = Path(__file__).resolve().parent.parent / "models"
+
+
 def default_model_path() -> Path:
     """The shipped light model, ``lc2_core/models/lc2-light/`` (package data)."""
-    return Path(__file__).resolve().parent.parent / "models" / "lc2-light"
+    return PACKAGED / "lc2-light"
+
+
+def model_path(weights: str | Path | None) -> Path:
+    """Where ``model.weights`` points: '' / None = :func:`default_model_path`; the name of a
+    shipped model (``lc2-light``, ``lc2-light-any``) = its package directory, unless a
+    directory of that name exists here; anything else = that directory."""
+    if not weights:
+        return default_model_path()
+    path = Path(weights)
+    if not path.exists() and len(path.parts) == 1 and (PACKAGED / path.name).is_dir():
+        return PACKAGED / path.name
+    return path
 
 
 def model_state(model: LC2Model) -> dict[str, torch.Tensor]:
@@ -74,9 +90,11 @@ def save_model(model: LC2Model, directory: str | Path,
     with atomic_open(directory / WEIGHTS_FILE, "wb") as fh:
         fh.write(data)
     arch = {k: getattr(model.cfg, k) for k in _ARCH_KEYS}
+    legacy = model.frame.kind == "lidar"
     meta = {
-        "format": FORMAT, "version": VERSION, "name": model.name, "model": arch,
-        "depth": dataclasses.asdict(model.depth),
+        "format": FORMAT, "version": 1 if legacy else VERSION, "name": model.name,
+        "model": arch, "depth": dataclasses.asdict(model.depth),
+        **({"disparity_rows": list(model.frame.disparity_rows)} if legacy else {}),
         "weights_file": WEIGHTS_FILE,
         "weights_sha256": hashlib.sha256(data).hexdigest(),
         "encoders": {m: {"dim": model.encoder(m).dim,
@@ -103,10 +121,7 @@ def read_model_config(directory: str | Path) -> dict[str, Any]:
         raise ModelError(f"model config {path} is not valid JSON: {exc}") from exc
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ModelError(f"{path} is not an lc2 model config (format must be {FORMAT!r})")
-    if meta.get("version") == 1:
-        raise ModelError(f"{path}: a version-1 model (inputs in the LiDAR's own rows); this "
-                         f"lc2 feeds the camera-defined input frame: retrain it (lc2 train)")
-    if meta.get("version") != VERSION:
+    if meta.get("version") not in (1, VERSION):
         raise ModelError(f"{path}: unsupported model version {meta.get('version')!r}")
     return meta
 
@@ -115,7 +130,8 @@ def load_model(directory: str | Path | None = None, cfg: ModelConfig | None = No
     """Load a model directory written by :func:`save_model`.
 
     Args:
-        directory: the model directory; ``None`` = :func:`default_model_path`.
+        directory: the model directory, or a shipped model's name (:func:`model_path`);
+            ``None`` = :func:`default_model_path`.
         cfg: run-time choices (``inference``, ``device``, ``threads``) are taken from it; the
             architecture always comes from the saved config.
 
@@ -126,7 +142,7 @@ def load_model(directory: str | Path | None = None, cfg: ModelConfig | None = No
         ModelError: not a directory, missing/foreign config, a weight file that is not
             safetensors, a checksum mismatch, or weights that do not fit the architecture.
     """
-    directory = default_model_path() if directory is None else Path(directory)
+    directory = model_path(directory)
     if not directory.is_dir():
         if directory.is_file():
             raise ModelError(f"{directory} is a file; a model is a directory holding "
@@ -150,14 +166,18 @@ def load_model(directory: str | Path | None = None, cfg: ModelConfig | None = No
         arch = {k: v for k, v in meta["model"].items() if k in _ARCH_KEYS}
         model_cfg = dataclasses.replace(runtime, **arch)
         depth = DepthConfig(**meta["depth"])
-    except (KeyError, TypeError) as exc:
+        legacy = meta["version"] == 1
+        rows = tuple(float(r) for r in meta.get("disparity_rows", (0.0, 1.0)))
+    except (KeyError, TypeError, ValueError) as exc:
         raise ModelError(f"{directory}/config.json: bad model section: {exc}") from exc
     try:
         tensors = safetensors.torch.load(data)
     except Exception as exc:  # safetensors raises its own error types
         raise ModelError(f"{weights} is not a valid safetensors file: {exc}") from exc
     model = build_model(dataclasses.replace(model_cfg, device="cpu"), depth,
-                        name=meta.get("name") or None)
+                        name=meta.get("name") or None,
+                        frame_kind="lidar" if legacy else "camera",
+                        disparity_rows=rows)  # type: ignore[arg-type]
     for modality in ("range", "disparity"):
         prefix = f"{modality}."
         part = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -214,3 +215,41 @@ def test_shipped_model_loads_and_encodes() -> None:
     d = model.range_encoder.encode(x[None])
     assert d.shape == (1, meta["encoders"]["range"]["dim"])
     np.testing.assert_allclose(np.linalg.norm(d), 1.0, atol=1e-5)
+
+
+def test_model_versions_keep_their_input_frame(tmp_path) -> None:
+    """Version 2 (camera-defined frame) is what new models are; a version-1 model keeps the
+    paper's LiDAR-row input and its disparity rows through save and load."""
+    cfg = ModelConfig(input_height=8, input_width=16)
+    new = build_model(cfg)
+    save_model(new, tmp_path / "v2")
+    assert read_model_config(tmp_path / "v2")["version"] == 2
+    assert load_model(tmp_path / "v2").frame.kind == "camera"
+    old = build_model(cfg, frame_kind="lidar", disparity_rows=(0.25, 0.75))
+    save_model(old, tmp_path / "v1")
+    meta = read_model_config(tmp_path / "v1")
+    assert meta["version"] == 1 and meta["disparity_rows"] == [0.25, 0.75]
+    back = load_model(tmp_path / "v1")
+    assert back.frame.kind == "lidar" and back.frame.disparity_rows == (0.25, 0.75)
+    # the LiDAR-row frame crops the panorama's columns in the camera's FoV, all rows
+    pano = np.full((16, 256), 10.0, dtype=np.float32)
+    pano[:, 120:136] = 5.0  # straight ahead is nearer
+    ahead, behind = back.prepare_range_crops(pano, LIDAR, CAM, 2)
+    assert ahead.shape == (8, 16) and ahead[:, 7:9].mean() > behind[:, 7:9].mean()
+    disp = np.ones((40, 16), dtype=np.float32)
+    disp[:10] = 2.0  # the top quarter is cut away by the rows (0.25, 0.75)
+    np.testing.assert_allclose(back.prepare_disparity(disp, CAM), 1 / back.depth.clip)
+    with pytest.raises(ModelError, match="disparity_rows"):
+        build_model(cfg, frame_kind="lidar", disparity_rows=(0.8, 0.2))
+
+
+def test_model_path_finds_shipped_models_by_name(tmp_path, monkeypatch) -> None:
+    from lc2_core.model import model_path
+
+    assert model_path("") == default_model_path()
+    assert model_path("lc2-light-any") == default_model_path().parent / "lc2-light-any"
+    assert model_path("lc2-light-any").is_dir()
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "lc2-light-any").mkdir()  # a directory of that name here wins
+    assert model_path("lc2-light-any") == Path("lc2-light-any")
+    assert model_path(tmp_path / "mine") == tmp_path / "mine"
