@@ -29,6 +29,7 @@ __all__ = [
     "STALE_MAX_AGE_S",
     "atomic_open",
     "atomic_save_npy",
+    "atomic_save_png",
     "atomic_write_json",
     "atomic_write_text",
     "clean_stale_staging",
@@ -133,6 +134,18 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 def atomic_write_json(path: str | Path, data: Any) -> None:
     """Write JSON (indented, sorted keys) atomically."""
     atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+
+def atomic_save_png(path: str | Path, fig: Any, dpi: int = 110, **savefig: Any) -> Path:
+    """Save a matplotlib figure as PNG atomically, then close it (``savefig`` keywords such
+    as ``bbox_inches`` pass through). Returns the path."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    with atomic_open(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=dpi, **savefig)
+    plt.close(fig)
+    return path
 
 
 def atomic_save_npy(path: str | Path, array: np.ndarray) -> None:

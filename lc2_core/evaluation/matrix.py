@@ -134,7 +134,7 @@ def plot_matrix(rows: list[MatrixRow], path: str | Path, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from lc2_core.io import atomic_open
+    from lc2_core.io import atomic_save_png
 
     labels = [f"{r.dataset}\n{r.sensor} {r.query_session}" for r in rows]
     x = np.arange(len(rows))
@@ -147,8 +147,4 @@ def plot_matrix(rows: list[MatrixRow], path: str | Path, title: str) -> Path:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
-    path = Path(path)
-    with atomic_open(path, "wb") as fh:
-        fig.savefig(fh, format="png", dpi=110)
-    plt.close(fig)
-    return path
+    return atomic_save_png(path, fig)

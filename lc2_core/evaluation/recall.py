@@ -164,7 +164,7 @@ def plot_curves(results: dict[str, RecallResult], path: str | Path, title: str) 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from lc2_core.io import atomic_open
+    from lc2_core.io import atomic_save_png
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
     for label, res in results.items():
@@ -180,8 +180,4 @@ def plot_curves(results: dict[str, RecallResult], path: str | Path, title: str) 
         ax.legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    with atomic_open(path, "wb") as fh:
-        fig.savefig(fh, format="png", dpi=110)
-    plt.close(fig)
-    return path
+    return atomic_save_png(path, fig)

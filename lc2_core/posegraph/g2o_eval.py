@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from lc2_core.config import PoseGraphConfig
-from lc2_core.io import atomic_open, atomic_write_text
+from lc2_core.io import atomic_save_png, atomic_write_text
 from lc2_core.posegraph.graph import LoopGraph, SolveResult, solve
 from lc2_core.trajectory import Trajectory, write_tum
 
@@ -107,11 +107,8 @@ def plot_g2o(ev: G2oEvaluation, path: str | Path, title: str = "") -> None:
     if title:
         fig.suptitle(title)
     fig.tight_layout(rect=(0, 0, 1, 0.95) if title else None)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_open(path, "wb") as f:
-        fig.savefig(f, format="png", dpi=110)
-    plt.close(fig)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_save_png(path, fig)
 
 
 def write_g2o_report(ev: G2oEvaluation, out_dir: str | Path, vertex_ids: np.ndarray,

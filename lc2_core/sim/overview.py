@@ -21,7 +21,7 @@ import numpy as np
 from lc2_core.config import DepthConfig
 from lc2_core.dataset import CameraModel
 from lc2_core.depth import normalised_disparity
-from lc2_core.io import atomic_open
+from lc2_core.io import atomic_save_png
 from lc2_core.projection import crop_fov
 from lc2_core.sim.raycast import BOX
 
@@ -29,11 +29,6 @@ __all__ = ["write_examples", "write_overview"]
 
 _COLOURS = {0: "#e8e8e8", 1: "#8c8c8c", 2: "#8b5a2b", 3: "#000000", 4: "#5a3d1e",
             5: "#4caf50", 6: "#3f6fd1", 7: "#b08040"}
-
-
-def _save(fig: Any, path: Path) -> None:
-    with atomic_open(path, "wb") as fh:
-        fig.savefig(fh, format="png", dpi=110, bbox_inches="tight")
 
 
 def write_overview(path: Path, world: Any, sessions: list[dict[str, Any]], database: str
@@ -82,8 +77,7 @@ def write_overview(path: Path, world: Any, sessions: list[dict[str, Any]], datab
     ax.set_ylabel("y north [m]")
     ax.set_title("lc2 sim: town, trajectories (o = start) and database geotags")
     ax.legend(loc="upper right", fontsize=8)
-    _save(fig, path)
-    plt.close(fig)
+    atomic_save_png(path, fig, bbox_inches="tight")
 
 
 def write_examples(path: Path, sessions: list[dict[str, Any]], camera: CameraModel,
@@ -126,5 +120,4 @@ def write_examples(path: Path, sessions: list[dict[str, Any]], camera: CameraMod
             ax.set_yticks([])
     fig.suptitle("same place, both modalities in the normalised disparity domain "
                  "(near = red, far = blue, white = no data)", fontsize=10)
-    _save(fig, path)
-    plt.close(fig)
+    atomic_save_png(path, fig, bbox_inches="tight")
