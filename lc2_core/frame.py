@@ -34,8 +34,8 @@ from lc2_core.errors import ProjectionError
 from lc2_core.projection import crop_fov, row_elevations
 from lc2_core.sensors import LidarModel
 
-__all__ = ["InputFrame", "camera_from_config", "coverage", "disparity_input", "range_inputs",
-           "view_rays"]
+__all__ = ["InputFrame", "camera_from_config", "camera_yaw_deg", "coverage", "disparity_input",
+           "range_inputs", "view_rays"]
 
 _SAME_SURFACE = 0.1  # neighbours within 10 % of each other's range are one surface
 # Measured on the default town (20 images, correlation of range vs camera input where both
@@ -88,6 +88,12 @@ class InputFrame:
         fy, cy = camera.K[1, 1] * sy, camera.K[1, 2] * sy
         top, bottom = np.tan(np.radians(self.band_deg))
         return float(cy - fy * top), float(cy - fy * bottom)
+
+
+def camera_yaw_deg(camera: CameraModel) -> float:
+    """Yaw of the camera's viewing direction (optical z) in the LiDAR frame, degrees CCW."""
+    fwd = np.asarray(camera.T_lidar_camera, dtype=np.float64)[:3, 2]
+    return float(np.degrees(np.arctan2(fwd[1], fwd[0])))
 
 
 def camera_from_config(cam: CameraConfig, scale: float = 1.0) -> CameraModel:
@@ -256,8 +262,7 @@ def _lidar_frame_inputs(rng: np.ndarray, camera: CameraModel, frame: InputFrame,
                         ) -> np.ndarray:
     """Version-1 inputs: the panorama's columns in the camera's horizontal FoV at its yaw
     plus each offset, every row of the LiDAR, resized without blending holes."""
-    fwd = np.asarray(camera.T_lidar_camera, dtype=np.float64)[:3, 2]
-    yaw0 = float(np.degrees(np.arctan2(fwd[1], fwd[0])))
+    yaw0 = camera_yaw_deg(camera)
     img = np.where(np.isfinite(rng), rng, np.float32(0))
     crops = [resize_masked(crop_fov(img, camera.hfov_deg, yaw0 + float(yaw)), frame.height,
                            frame.width) for yaw in np.asarray(yaws_deg, dtype=np.float64).ravel()]

@@ -31,14 +31,14 @@ from lc2_core.io import atomic_open, atomic_write_json
 from lc2_core.model.encoder import LC2Model, build_model, pick_device
 from lc2_core.model.errors import ModelError
 
-__all__ = ["FORMAT", "PACKAGED", "VERSION", "WEIGHTS_FILE", "default_model_path", "load_model",
-           "model_path", "model_state", "read_model_config", "save_model"]
+__all__ = ["ARCH_KEYS", "FORMAT", "PACKAGED", "VERSION", "WEIGHTS_FILE", "default_model_path",
+           "load_model", "model_path", "model_state", "read_model_config", "save_model"]
 
 FORMAT = "lc2-model"
 WEIGHTS_FILE = "model.safetensors"
 # ModelConfig fields that define the architecture and preprocessing (saved with the weights);
 # the rest (weights path, inference path, device, threads) are run-time choices.
-_ARCH_KEYS = ("variant", "pooling", "clusters", "pca_dim", "input_height", "input_width",
+ARCH_KEYS = ("variant", "pooling", "clusters", "pca_dim", "input_height", "input_width",
               "input_band_deg", "tolerance", "seed")
 VERSION = 2
 
@@ -89,7 +89,7 @@ def save_model(model: LC2Model, directory: str | Path,
     data = safetensors.torch.save(model_state(model))
     with atomic_open(directory / WEIGHTS_FILE, "wb") as fh:
         fh.write(data)
-    arch = {k: getattr(model.cfg, k) for k in _ARCH_KEYS}
+    arch = {k: getattr(model.cfg, k) for k in ARCH_KEYS}
     legacy = model.frame.kind == "lidar"
     meta = {
         "format": FORMAT, "version": 1 if legacy else VERSION, "name": model.name,
@@ -163,7 +163,7 @@ def load_model(directory: str | Path | None = None, cfg: ModelConfig | None = No
                          f"{str(meta.get('weights_sha256'))[:12]}... (corrupt or replaced)")
     runtime = cfg or ModelConfig()
     try:
-        arch = {k: v for k, v in meta["model"].items() if k in _ARCH_KEYS}
+        arch = {k: v for k, v in meta["model"].items() if k in ARCH_KEYS}
         model_cfg = dataclasses.replace(runtime, **arch)
         depth = DepthConfig(**meta["depth"])
         legacy = meta["version"] == 1

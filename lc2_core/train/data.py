@@ -16,19 +16,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm import tqdm
 
-from lc2_core.dataset import CameraModel, Dataset
+from lc2_core.dataset import Dataset
+from lc2_core.frame import camera_yaw_deg
 from lc2_core.geometry import yaw_of
 from lc2_core.model.encoder import LC2Model, crop_offsets_deg
 from lc2_core.model.errors import TrainError
 from lc2_core.train.augment import random_table, subsample
 
-__all__ = ["Places", "camera_yaw_deg", "load_places"]
-
-
-def camera_yaw_deg(camera: CameraModel) -> float:
-    """Yaw of the camera's viewing direction (optical z) in the LiDAR frame, degrees CCW."""
-    fwd = np.asarray(camera.T_lidar_camera, dtype=np.float64)[:3, 2]
-    return float(np.degrees(np.arctan2(fwd[1], fwd[0])))
+__all__ = ["Places", "load_places"]
 
 
 @dataclass

@@ -44,7 +44,7 @@ from lc2_core.evaluation.recall import crop_distances
 from lc2_core.io import atomic_open, atomic_write_json
 from lc2_core.model.encoder import Encoder, LC2Model, build_model
 from lc2_core.model.errors import TrainError
-from lc2_core.model.io import save_model
+from lc2_core.model.io import ARCH_KEYS, save_model
 from lc2_core.train.data import Places, load_places
 from lc2_core.train.kmeans import kmeans
 from lc2_core.train.losses import contrastive_loss, triplet_loss
@@ -453,11 +453,11 @@ def cosine_lr(base: float, final: float, step: int, total: int) -> float:
 
 
 def finetune_config(cfg: Config, start: LC2Model) -> Config:
-    """``cfg`` with the architecture of ``start`` (variant, input size and band, depth
-    domain, clusters, whitening size): a fine-tune keeps the model's own geometry."""
-    arch = {k: getattr(start.cfg, k) for k in ("variant", "pooling", "clusters", "pca_dim",
-                                               "input_height", "input_width",
-                                               "input_band_deg")}
+    """``cfg`` with the architecture of ``start`` (the keys a model file saves,
+    :data:`lc2_core.model.io.ARCH_KEYS`: variant, input size and band, clusters, whitening
+    size ...) and its depth domain: a fine-tune keeps the model's own geometry. The training
+    seed still comes from ``train.seed``."""
+    arch = {k: getattr(start.cfg, k) for k in ARCH_KEYS}
     return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **arch),
                                depth=start.depth)
 
