@@ -105,7 +105,14 @@ from lc2_core.posegraph.graph import (
     solve,
     studentized_d2,
 )
-from lc2_core.posegraph.state_file import check_state, read_state, saved_config, saved_merge
+from lc2_core.posegraph.state_file import (
+    check_state,
+    read_state,
+    saved_config,
+    saved_merge,
+    saved_schedule,
+)
+from lc2_core.posegraph.stiffness import MIN_LOOPS
 
 __all__ = ["SPAN_WAIVER", "STATE_FORMAT", "LocalizationState", "LoopCounts", "LoopRecord",
            "LoopStatus", "OnlinePoseGraph", "PriorDecision", "count_loops",
@@ -306,6 +313,9 @@ class OnlinePoseGraph:
         # the odometry factors' rotation sigma: the configured one until a batch solve
         # chooses it from the loops (pose_graph.adapt_odom_rot_sigma), then that one
         self._set_rot_sigma(cfg.odom_rot_sigma or cfg.odom_sigma)
+        # accepted loops at the last batch solve, and accepted one by one since: the
+        # rotation sigma is estimated again each time they have doubled
+        self._solved_with, self._accepted_since = 0, 0
         # merged keyframes (see the module): [0, _base) left iSAM2, their poses frozen
         self._base = 0
         self._base_prior: tuple[np.ndarray, np.ndarray] | None = None  # mean, tangent cov
@@ -694,10 +704,18 @@ class OnlinePoseGraph:
                 rec.factor_index = self._update(factors, values)[-1]
                 rec.status = LoopStatus.ACCEPTED
                 self._reject_streak = 0
+                self._accepted_since += 1
             else:
                 rec.status = LoopStatus.REJECTED
                 self._reject_streak += 1
-        if self._reject_streak >= 2 * self.cfg.online_min_loops:
+        if (self.cfg.adapt_odom_rot_sigma and self.cfg.odom_rot_sigma == 0
+                and self._accepted_since >= max(self._solved_with, MIN_LOOPS // 2)):
+            # twice the loops of the last estimate: estimate the stiffness again (a
+            # logarithmic number of batch solves; the first bootstrap often had too few)
+            log.info("online: %d loops accepted since the last batch solve; re-solving to "
+                     "estimate the odometry stiffness", self._accepted_since)
+            self._bootstrap()
+        elif self._reject_streak >= 2 * self.cfg.online_min_loops:
             # Every recent loop disagrees with the graph: the graph, not the loops, is
             # likely wrong (e.g. a bootstrap on too few loops). Re-solve everything in batch.
             log.info("online: %d loops in a row rejected; batch re-solve of all loops",
@@ -908,6 +926,7 @@ class OnlinePoseGraph:
         if not b:
             self._anchor = lg.initial.atPose3(keyframe_key(0)).matrix()
         self._reject_streak = 0
+        self._solved_with, self._accepted_since = int(result.accepted.sum()), 0
         prior, self._prior = self._prior, None
         self._restart(result.poses)
         log.info("bootstrap: %d of %d loops accepted", int(result.accepted.sum()), len(usable))
@@ -1160,6 +1179,11 @@ class OnlinePoseGraph:
                 "config": dataclasses.asdict(self.cfg),
                 "stamp_tolerance_s": self.stamp_tolerance_s,
                 "odom_rot_sigma": self._rot_sigma,
+                # where the online schedule stands, so a resumed graph decides as this one
+                "schedule": {"recheck_cursor": self._recheck_cursor,
+                             "reject_streak": self._reject_streak,
+                             "solved_with": self._solved_with,
+                             "accepted_since": self._accepted_since},
                 "decisions": [r.decision.to_dict() for r in self._loops]}
         if self._prior is not None:
             p = self._prior
@@ -1223,6 +1247,9 @@ class OnlinePoseGraph:
                 raise GraphStateError(f"{path}: odom_rot_sigma {sigma!r} is not a positive "
                                       "number")
             self._set_rot_sigma(float(sigma))
+        if "schedule" in meta:  # (files from before it was saved start it afresh)
+            self._recheck_cursor, self._reject_streak, self._solved_with, \
+                self._accepted_since = saved_schedule(path, meta["schedule"])
         if "merged" in meta:
             self._base, mean, cov = saved_merge(path, meta["merged"], len(self._stamps))
             self._base_prior = (mean, cov)

@@ -24,8 +24,11 @@ from lc2_core.config import PoseGraphConfig, config_from_dict
 from lc2_core.errors import ConfigError
 from lc2_core.posegraph.errors import GraphStateError
 
-__all__ = ["KEYFRAME_ARRAYS", "LOOP_ARRAYS", "check_state", "read_state", "saved_config",
-           "saved_merge"]
+__all__ = ["KEYFRAME_ARRAYS", "LOOP_ARRAYS", "SCHEDULE_FIELDS", "check_state", "read_state",
+           "saved_config", "saved_merge", "saved_schedule"]
+
+#: The online schedule's counters, in the order :func:`saved_schedule` returns them.
+SCHEDULE_FIELDS = ("recheck_cursor", "reject_streak", "solved_with", "accepted_since")
 
 #: Per-keyframe arrays: name -> (dtype kinds accepted, shape of one entry).
 KEYFRAME_ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
@@ -224,3 +227,22 @@ def saved_merge(path: str | Path, saved: object, keyframes: int
             and np.all(np.linalg.eigvalsh(cov) > 0)):
         raise GraphStateError(f"{path}: merged: prior_cov is not positive definite")
     return k, pose, cov
+
+
+def saved_schedule(path: str | Path, saved: object) -> tuple[int, ...]:
+    """The ``schedule`` entry of a state file's metadata: the online graph's counters
+    (:data:`SCHEDULE_FIELDS`: the re-check cursor, the rejection streak, the accepted loops
+    at the last batch solve and since), each a non-negative integer.
+
+    Raises:
+        GraphStateError: not an object of exactly those fields, or a value that is not a
+            non-negative integer.
+    """
+    if not isinstance(saved, dict) or set(saved) != set(SCHEDULE_FIELDS):
+        raise GraphStateError(f"{path}: schedule: not a saved schedule "
+                              f"({', '.join(SCHEDULE_FIELDS)})")
+    values = tuple(saved[f] for f in SCHEDULE_FIELDS)
+    if not all(type(v) is int and v >= 0 for v in values):
+        raise GraphStateError(f"{path}: schedule: {saved} holds a value that is not a "
+                              "non-negative integer")
+    return values

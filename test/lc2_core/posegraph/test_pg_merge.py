@@ -122,11 +122,11 @@ def test_merged_graph_round_trips_and_resumes(tmp_path):
     np.testing.assert_allclose(back.poses()[:, :3, 3], og.poses()[:, :3, 3], atol=0.05)
 
 
-def _bad_merge(tmp_path, merged: object):
+def _bad_merge(tmp_path, merged: object, key: str = "merged"):
     arrays = _generated_state(300, 100)
     path = tmp_path / "graph.npz"
     meta = json.loads(bytes(arrays["meta"]).decode())
-    meta["merged"] = merged(meta["merged"]) if callable(merged) else merged
+    meta[key] = merged(meta[key]) if callable(merged) else merged
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     with atomic_open(path, "wb") as fh:
         np.savez(fh, **arrays)
@@ -146,6 +146,17 @@ def test_a_corrupt_merge_entry_is_refused(tmp_path, merged, match):
         return
     with pytest.raises(GraphStateError, match=match):
         OnlinePoseGraph.load(_bad_merge(tmp_path, merged))
+
+
+@pytest.mark.parametrize(("schedule", "match"), [
+    ([1, 2, 3, 4], "not a saved schedule"),
+    (lambda s: {**s, "extra": 1}, "not a saved schedule"),
+    (lambda s: {**s, "solved_with": -1}, "non-negative integer"),
+    (lambda s: {**s, "recheck_cursor": 1.5}, "non-negative integer"),
+])
+def test_a_corrupt_schedule_entry_is_refused(tmp_path, schedule, match):
+    with pytest.raises(GraphStateError, match=match):
+        OnlinePoseGraph.load(_bad_merge(tmp_path, schedule, key="schedule"))
 
 
 def _generated_state(n: int, window: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -175,6 +186,8 @@ def _generated_state(n: int, window: int, seed: int = 0) -> dict[str, np.ndarray
     cfg = dataclasses.replace(PoseGraphConfig(), full_resolution_keyframes=window)
     meta = {"format": STATE_FORMAT, "version": 1, "config": dataclasses.asdict(cfg),
             "stamp_tolerance_s": 0.05, "odom_rot_sigma": cfg.odom_sigma,
+            "schedule": {"recheck_cursor": 7, "reject_streak": 1, "solved_with": 40,
+                         "accepted_since": 3},
             "decisions": decisions,
             "merged": {"keyframes": base, "prior_pose": estimate[base].ravel().tolist(),
                        "prior_cov": np.diag([1e-4] * 3 + [0.01] * 3).ravel().tolist()}}

@@ -185,3 +185,36 @@ def test_the_online_graph_uses_the_sigma_its_bootstrap_chose(tmp_path: Path) -> 
     np.savez(tmp_path / "bad.npz", **arrays)
     with pytest.raises(GraphStateError, match="odom_rot_sigma"):
         OnlinePoseGraph.load(tmp_path / "bad.npz")
+
+
+def test_the_online_graph_re_estimates_as_its_loops_double(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """A drifting odometry (0.3 deg per sqrt(m)) whose early bootstraps cannot yet tell
+    its drift from the targets' noise (19 and 38 loops: the stiff end): re-solving each
+    time the accepted loops double reaches the batch solve's sigma and trajectory (without
+    it the online graph stayed stiff: 3.19 m against the batch's 0.50 m), in a logarithmic
+    number of batch solves."""
+    import logging
+
+    from lc2_core.posegraph.candidates import LoopCandidate
+    from lc2_core.posegraph.online import OnlinePoseGraph
+
+    n = 1000
+    gt, odom = _staircase(n, 0.3, seed=2, drift_seed=2)
+    kf = list(range(3, n, 8))
+    noise = np.random.default_rng(2).normal(0, 2.0, (n, 2))
+    xyz = np.c_[gt[:, :2, 3] + noise, gt[:, 2, 3]]
+    g = OnlinePoseGraph(ADAPT)
+    with caplog.at_level(logging.INFO, logger="lc2_core.posegraph.online"):
+        for k in range(n):
+            g.add_keyframe(float(k), odom[k])
+            if k in kf:
+                g.add_loop(LoopCandidate(float(k), k, k, *map(float, xyz[k]), distance=0.1))
+    batch = solve(build_geotag_graph(odom, [GeotagLoop(k, i, xyz[k]) for i, k in enumerate(kf)],
+                                     ADAPT), ADAPT, "information")
+    assert batch.odom_rot_sigma == ADAPT.odom_sigma  # 125 loops show the drift
+    assert g.odom_rot_sigma == batch.odom_rot_sigma
+    ate, ate_batch = ate_rmse(g.poses(), gt), ate_rmse(batch.poses, gt)
+    assert ate <= 1.1 * ate_batch and ate < 0.2 * ate_rmse(odom, gt)
+    resolves = sum("re-solving to estimate" in r.getMessage() for r in caplog.records)
+    assert 1 <= resolves <= math.ceil(math.log2(len(kf)))
