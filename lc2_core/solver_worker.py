@@ -244,12 +244,12 @@ def handle(stage: PoseGraphStage, seq: int, req: Request) -> Reply:
                        failed=[ErrorInfo.of(e) for e in res.failed], notice=res.notice,
                        prior=res.prior)
             changed = res.keyframe >= 0 or bool(res.loops) or res.prior is not None
-            if res.loops or res.prior is not None:
+            if res.prior is not None:
                 out["view"] = True
         elif req.kind == "candidates":
             loop = stage.on_candidates(req.stamp_ns, req.candidates)
             if loop is not None:
-                out.update(loops=[loop], view=True)
+                out["loops"] = [loop]
                 changed = True
         elif req.kind == "initial_pose":
             if req.pose is None or req.cov is None:

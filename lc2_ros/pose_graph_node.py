@@ -20,11 +20,13 @@ retrieval node's PointCloud2 table). Publishes, all in ``nodes.map_frame``:
   (:class:`lc2_core.posegraph.online.LocalizationState`); also in ``/diagnostics`` as
   ``localization_state``. ``lc2/odom_corrected`` is published in every state, with the
   graph's covariance (before localization that of the weak anchor, 1000 m);
-* ``lc2/path`` nav_msgs/Path of the corrected keyframes: after every loop update, and
-  every ``nodes.path_period_s`` when keyframes were added (a path of thousands of poses is
-  not re-sent per keyframe);
+* ``lc2/path`` nav_msgs/Path of the corrected keyframes: every ``nodes.path_period_s``
+  while keyframes or loops were added, and at once after an initial pose, reset, relocalize
+  or load (a path of thousands of poses is neither sent by the worker nor rebuilt per
+  keyframe or loop: at 100k keyframes that is 13 MB per loop);
 * ``lc2/loops`` visualization_msgs/MarkerArray: one arrow per loop from its corrected
-  keyframe to its geotag, green accepted, red rejected, yellow pending.
+  keyframe to its geotag, green accepted, red rejected, yellow pending; with the path, when
+  loops were added since the last one.
 
 Persistence: with ``nodes.graph_path`` set, the graph is reloaded at start when the file
 exists (a corrupt file is a fatal error naming it), saved by the ``lc2/save_graph`` service
@@ -100,10 +102,8 @@ from lc2_core.msgs import pose_to_matrix
 from lc2_core.posegraph.candidates import LoopCandidate
 from lc2_core.posegraph.online import (
     LocalizationState,
-    LoopRecord,
     LoopStatus,
     PriorDecision,
-    count_loops,
 )
 from lc2_core.solver_worker import (
     ErrorInfo,
@@ -199,6 +199,7 @@ class PoseGraphNode(Lc2Node):
         self._waiters: dict[int, tuple[float, Any]] = {}  # seq -> (deadline, future)
         self._view_asked = False
         self._path_dirty = False
+        self._loops_dirty = False  # loops were added since the last lc2/loops
         self._m2o = np.eye(4)
         self._cov = np.zeros((6, 6))
         self._pose = np.eye(4)  # the latest accepted odometry T_odom_base
@@ -319,14 +320,8 @@ class PoseGraphNode(Lc2Node):
         catch-up after a long solve would build thousands of poses and markers per reply)."""
         replies = self.solver.replies()
         last = max((i for i, r in enumerate(replies) if r.view is not None), default=-1)
-        skipped = False  # a loop update whose markers a later view carries
         for i, reply in enumerate(replies):
-            views = i == last or reply.kind not in ("odom", "candidates", "view")
-            skipped = skipped or (not views and bool(reply.loops))
-            self._take(reply, views)
-        view = replies[last].view if skipped else None
-        if view is not None and replies[last].kind == "view":
-            self._publish_loops(view, [])
+            self._take(reply, i == last or reply.kind not in ("odom", "view"))
         if not self.solver.alive:
             self._tell_death()
 
@@ -423,10 +418,11 @@ class PoseGraphNode(Lc2Node):
             self._view_asked = False
             if reply.view is not None and views:
                 self._publish_path(reply.view)
+                if self._loops_dirty:
+                    self._publish_loops(reply.view)
         elif kind in ("odom", "candidates"):
-            if reply.loops and reply.view is not None and views:
-                self._publish_path(reply.view)
-                self._publish_loops(reply.view, reply.loops[-1].records)
+            if reply.loops:  # the path and markers follow on the path timer
+                self._path_dirty = self._loops_dirty = True
             if reply.prior is not None:  # an initial pose that waited for this keyframe
                 self._prior_decided(reply.prior, reply, tf=False)  # map -> odom follows
             else:
@@ -596,7 +592,7 @@ class PoseGraphNode(Lc2Node):
         view = reply.view
         if view is not None and len(view.stamps):
             self._publish_path(view)
-            self._publish_loops(view, [])
+            self._publish_loops(view)
             if tf:
                 self._publish_map_to_odom(self._last_stamp_ns)
             return
@@ -631,7 +627,7 @@ class PoseGraphNode(Lc2Node):
     def _on_path_timer(self) -> None:
         """Keyframes were added since the last path: ask the core for them (one at a time)."""
         with self._core_lock:
-            if self._path_dirty and not self._view_asked and self._submit(
+            if (self._path_dirty or self._loops_dirty) and not self._view_asked and self._submit(
                     Request("view")) is not None:
                 self._view_asked = True
                 self._drain()
@@ -647,8 +643,9 @@ class PoseGraphNode(Lc2Node):
         self.pub_path.publish(msg)
         self.diag.published("lc2/path")
 
-    def _publish_loops(self, view: GraphView, records: list[LoopRecord]) -> None:
+    def _publish_loops(self, view: GraphView) -> None:
         """All loops as arrows keyframe -> geotag, coloured by status."""
+        self._loops_dirty = False
         frame = self.cfg.nodes.map_frame
         out = MarkerArray()
         for i, rec in enumerate(view.loops):
@@ -665,9 +662,6 @@ class PoseGraphNode(Lc2Node):
             out.markers.append(m)
         self.pub_loops.publish(out)
         self.diag.published("lc2/loops")
-        if records:
-            accepted = count_loops(records).accepted
-            self.get_logger().debug(f"{accepted} of {len(records)} loops accepted")
 
     # ------------------------------------------------------------------ persistence
 

@@ -109,6 +109,9 @@ def test_worker_equals_the_stage_in_process(worker: SolverProcess, tmp_path: Pat
                  for r in ref.graph.loops]
     view = replies[-2].view
     assert view is not None
+    # inputs' replies stay small: the whole path goes only to a view (the node's path timer)
+    assert any(r.loops for r in odom) or any(r.loops for r in replies if r.kind == "candidates")
+    assert all(r.view is None for r in replies if r.kind in ("odom", "candidates"))
     assert [(r.keyframe, r.candidate.db_index, r.status, r.decision.reason)
             for r in view.loops] == decisions
     # the drive really localized, accepted true loops and refused the false ones
