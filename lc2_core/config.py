@@ -301,6 +301,10 @@ class PoseGraphConfig:
                                       "a second fit with this fraction of the best fit's loops is "
                                       "ambiguous (all refused).",
                                       gt=0.0, le=1.0)
+    consistency_nfa: float = _p(0.01, "Consistency gate: a fit counts only when geotags "
+                                "scattered at random over the window's area would agree with "
+                                "some fit as closely less often than this (number of false "
+                                "alarms; larger = looser agreements count).", gt=0.0)
     lost_after_loops: int = _p(10, "Localization state: lost once this many judged loops in "
                                "a row (after the last accepted one) disagree with the "
                                "solution.", ge=1, le=100000)

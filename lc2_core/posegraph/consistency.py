@@ -27,8 +27,20 @@ odometry path:
    systematically confuses places (a whole stream shifted along a staircase of blocks)
    leaves structured left-overs that make a second plausible fit; true loops leave few
    left-overs, and random false loops leave many that agree on nothing;
-6. the loop is *consistent* when it is an inlier of that fit, ``ambiguous`` when the
-   window has no observable fit or two, ``inconsistent`` otherwise.
+6. the fit must be more than chance (an a-contrario test, as AC-RANSAC's): with ``m`` loops
+   in the window any two make a fit, and a geotag unrelated to it lands within ``e`` of
+   where the fit puts its keyframe with the chance ``q(e)`` of a point scattered at random
+   over the window's geotags' area (their bounding box grown by the tolerance). With
+   ``e_k`` its ``k``-th smallest residual, ``C(m, 2) C(m - 2, k - 2) q(e_k)^(k - 2)`` bounds
+   the expected number of as close agreements of random geotags; its least value over ``k``
+   (``consistency_min_loops`` up to the inliers) must be at most ``consistency_nfa``. Random
+   false loops on a street grid agree more often than the uniform model says (a grid maps
+   onto itself), so the bound is set low: in the default town four to six of forty random
+   loops made fits of 0.04-0.15 false alarms, and an all-false stream was localized 270 m
+   off for 95 keyframes before the test; true loops, even one in ten, score below 1e-6;
+7. the loop is *consistent* when it is an inlier of that fit, ``ambiguous`` when the
+   window has no observable fit, two, or one that chance explains, ``inconsistent``
+   otherwise.
 
 Patterns that cannot all be right fail here whatever the graph's noise model says: many
 queries far apart along the odometry matched to one database image (a hub), matches that
@@ -161,7 +173,11 @@ def odometry_consistency(odom_poses: np.ndarray, path_m: np.ndarray, target_xy: 
         if fit is None:
             reason[i] = "ambiguous"
             continue
-        best, score = fit
+        best, score, res_fit = fit
+        if _false_alarms(res_fit, g[win], tol, cfg.consistency_min_loops, int(best.sum())
+                         ) > cfg.consistency_nfa:
+            reason[i] = "ambiguous"
+            continue
         rest = ~best
         second = _best_fit(p[win][rest], yaw[win][rest], g[win][rest], tol[rest], cfg,
                            seed=int(seed_of[i]) + 1, observable=False,
@@ -174,6 +190,25 @@ def odometry_consistency(odom_poses: np.ndarray, path_m: np.ndarray, target_xy: 
         ok[i] = bool(best[int(np.flatnonzero(win == i)[0])])
         reason[i] = CONSISTENT if ok[i] else "inconsistent"
     return ConsistencyVerdict(ok, reason, support)
+
+
+def _false_alarms(res: np.ndarray, g: np.ndarray, tol: np.ndarray, k_min: int, k_max: int
+                  ) -> float:
+    """Number of false alarms of a rigid fit with residuals ``res`` over the window's ``m``
+    loops (see the module): the fewest, over ``k`` from ``k_min`` to ``k_max``, of
+    ``C(m, 2) C(m - 2, k - 2) q(e_k)^(k - 2)``, ``e_k`` the ``k``-th smallest residual and
+    ``q(e)`` the chance that a geotag scattered at random over the window's area lands within
+    ``e`` of where the fit puts its keyframe."""
+    m = len(g)
+    if k_max < max(k_min, 2):
+        return math.inf
+    area = float(np.prod(np.ptp(g, axis=0) + 2.0 * float(np.mean(tol))))
+    e = np.maximum(np.sort(res), 0.5)
+    best = math.inf
+    for k in range(max(k_min, 2), k_max + 1):
+        q = min(1.0, math.pi * float(e[k - 1]) ** 2 / area)
+        best = min(best, math.comb(m, 2) * math.comb(m - 2, k - 2) * q ** (k - 2))
+    return best
 
 
 def _observable(p: np.ndarray, yaw: np.ndarray, cfg: PoseGraphConfig) -> bool:
@@ -192,8 +227,8 @@ def _msac(res: np.ndarray, tol: np.ndarray) -> np.ndarray:
 
 def _best_fit(p: np.ndarray, yaw: np.ndarray, g: np.ndarray, tol: np.ndarray,
               cfg: PoseGraphConfig, seed: int, observable: bool = True,
-              tight: float = _TIGHT) -> tuple[np.ndarray, float] | None:
-    """Inlier mask and MSAC score of the best-scoring tight rigid fit of at least
+              tight: float = _TIGHT) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """Inlier mask, MSAC score and residuals of the best-scoring tight rigid fit of at least
     ``consistency_min_loops`` inliers (observable ones only, unless ``observable`` is
     false), or None."""
     m = len(p)
@@ -216,7 +251,7 @@ def _best_fit(p: np.ndarray, yaw: np.ndarray, g: np.ndarray, tol: np.ndarray,
                    rot[:, None, 1, 0] * p[None, :, 0] + rot[:, None, 1, 1] * p[None, :, 1]], -1)
     res = np.linalg.norm(rp + t[:, None, :] - g[None], axis=2)
     scores = _msac(res, tol[None])
-    best: tuple[np.ndarray, float] | None = None
+    best: tuple[np.ndarray, float, np.ndarray] | None = None
     # refine the best hypotheses (least squares on their inliers) until one is observable
     for k in np.argsort(-scores, kind="stable")[:_REFINED]:
         mask = res[k] <= tol
@@ -231,6 +266,6 @@ def _best_fit(p: np.ndarray, yaw: np.ndarray, g: np.ndarray, tol: np.ndarray,
                     and inl.sum() >= cfg.consistency_min_loops
                     and np.mean((res_k[inl] / tol[inl]) ** 2) <= tight
                     and (not observable or _observable(p[inl], yaw[inl], cfg))):
-                best = (inl, score)
+                best = (inl, score, res_k)
                 break
     return best

@@ -924,7 +924,10 @@ class OnlinePoseGraph:
             rec.decision = dec
             rec.status = LoopStatus.ACCEPTED if dec.accepted else LoopStatus.REJECTED
         if not b:
-            self._anchor = lg.initial.atPose3(keyframe_key(0)).matrix()
+            # the solution's own first keyframe: where the accepted loops put it, or with none
+            # the odometry's (the graph's start, a fit of every loop, would move the frame to
+            # loops just refused: 10 m off while localizing)
+            self._anchor = result.poses[0].copy()
         self._reject_streak = 0
         self._solved_with, self._accepted_since = int(result.accepted.sum()), 0
         prior, self._prior = self._prior, None

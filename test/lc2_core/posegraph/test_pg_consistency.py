@@ -172,6 +172,29 @@ def test_online_graph_decides_as_the_batch_solve(town, kind: str, ratio: float) 
     assert online[~truth].sum() <= 0.05 * max(1, (~truth).sum())
 
 
+@pytest.mark.parametrize("kind", ["random", "shift"])
+def test_a_refused_bootstrap_leaves_the_odometry(town, kind: str) -> None:
+    """An all-false stream: the bootstraps refuse every loop, and until a loop is accepted
+    the online estimate is the odometry itself (before, the graph's anchor moved to the
+    start of the solve, a fit of the loops just refused: 10 m off while localizing)."""
+    from lc2_core.posegraph import LoopCandidate, OnlinePoseGraph
+
+    loops, _ = _stream(town, kind, 1.0, seed=2)
+    og = OnlinePoseGraph(CFG)
+    by_kf = {lp.keyframe: lp for lp in loops}
+    held, refused = 0, 0
+    for i, pose in enumerate(town["odom"]):
+        og.add_keyframe(0.1 * i, pose)
+        if i in by_kf:
+            og.add_loop(LoopCandidate(0.1 * i, i, by_kf[i].db_index, *by_kf[i].xyz))
+        if not any(r.status == LoopStatus.ACCEPTED for r in og.loops):
+            held += 1
+            refused = max(refused, sum(r.status == LoopStatus.REJECTED for r in og.loops))
+            np.testing.assert_allclose(og.latest_pose(), pose, atol=1e-4, err_msg=str(i))
+    assert refused >= CFG.online_min_loops  # a bootstrap ran and refused its loops
+    assert held > 0.9 * len(town["odom"])
+
+
 def _scripted_stream(town, cfg: PoseGraphConfig, end: int, offset: np.ndarray | None = None
                      ) -> tuple[list, dict]:
     """none -> true loops -> wrong loops (keyframes 450-649: a random geotag 100-300 m away,
@@ -239,3 +262,35 @@ def test_a_wrong_solution_is_counted_without_the_gate(town) -> None:
     # an aligned odometry's 0.2 - 1.7 m); the gated run above: 0
     assert wrong["longest_run"] > 150 and wrong["keyframes"] == wrong["longest_run"]
     assert 450 <= wrong["first"] < 470
+
+
+def _l_window(agree: int, noise_m: float, seed: int) -> tuple[np.ndarray, ...]:
+    """40 loops along an L (two 100 m legs): ``agree`` of them (spread over both legs) put
+    on their true place with ``noise_m`` of error, the rest on random points of a 300 m
+    square."""
+    rng = np.random.default_rng(seed)
+    s = np.linspace(0.0, 200.0, 40)
+    xy = np.where(s[:, None] <= 100.0, np.c_[s, 0 * s], np.c_[100 + 0 * s, s - 100.0])
+    poses = np.stack([yaw_matrix(0.0 if si <= 100 else np.pi / 2, (x, y, 0.0))
+                      for si, (x, y) in zip(s, xy, strict=True)])
+    targets = rng.uniform(-100.0, 200.0, (40, 2))
+    true = np.linspace(0, 39, agree).round().astype(int)
+    targets[true] = xy[true] + rng.normal(0, noise_m, (agree, 2))
+    return poses, s, targets, true
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_an_agreement_that_chance_explains_is_refused(seed: int) -> None:
+    """Four loose agreements among 40 loops are what random geotags make (refused as
+    ambiguous by the chance test, consistency_nfa; at least three of them accepted without
+    it); twelve tight ones are not chance."""
+    loose = _l_window(4, 5.0, seed)
+    tested = np.ones(40, dtype=bool)
+    without = dataclasses.replace(CFG, consistency_nfa=1e12)
+    v = odometry_consistency(*loose[:3], tested, without)
+    assert v.ok[loose[3]].sum() >= 3
+    v = odometry_consistency(*loose[:3], tested, CFG)
+    assert not v.ok.any() and set(v.reason) == {"ambiguous"}
+    tight = _l_window(12, 1.5, seed)
+    v = odometry_consistency(*tight[:3], tested, CFG)
+    assert v.ok[tight[3]].all() and v.ok.sum() <= 14  # (a random one may fall in)

@@ -119,9 +119,10 @@ def test_noisy_targets_do_not_bend_a_good_odometry() -> None:
 
 
 def test_an_all_false_stream_with_the_estimator_on_keeps_the_odometry() -> None:
-    """Random wrong matches on a good odometry: 6 slip through the gate and the information
-    test; with the paper's sigma they bend the drive (1.5x the odometry's error), with the
-    estimate (too few loops: the fallback) it stays at the odometry's."""
+    """Random wrong matches on a good odometry: with the consistency gate's chance test off
+    (``consistency_nfa`` huge), 6 slip through the gate and the information test; with the
+    paper's sigma they bend the drive (1.5x the odometry's error), with the estimate (too
+    few loops: the fallback) it stays at the odometry's. The default gate refuses all."""
     gt, odom = _staircase(400, 0.03, seed=2, drift_seed=2, bias_deg=0.002)
     rng = np.random.default_rng(2)
     q = np.arange(3, 400, 8)
@@ -131,8 +132,10 @@ def test_an_all_false_stream_with_the_estimator_on_keeps_the_odometry() -> None:
                                    false_ratio=1.0, seed=2, query_indices=q.tolist())
     loops = [GeotagLoop(c.query_index, c.db_index, c.xyz) for c in cands]
     ate_odom = ate_rmse(odom, gt)
-    fixed = solve(build_geotag_graph(odom, loops, FIXED), FIXED, "information")
-    adapted = solve(build_geotag_graph(odom, loops, ADAPT), ADAPT, "information")
+    assert not solve(build_geotag_graph(odom, loops, FIXED), FIXED, "information").accepted.any()
+    fixed_cfg, adapt_cfg = (dataclasses.replace(c, consistency_nfa=1e12) for c in (FIXED, ADAPT))
+    fixed = solve(build_geotag_graph(odom, loops, fixed_cfg), fixed_cfg, "information")
+    adapted = solve(build_geotag_graph(odom, loops, adapt_cfg), adapt_cfg, "information")
     assert 0 < fixed.accepted.sum() < 10
     assert ate_rmse(fixed.poses, gt) > 1.3 * ate_odom
     assert adapted.stiffness is not None and adapted.stiffness.reason == "too_few_loops"
