@@ -372,8 +372,9 @@ class NodesConfig:
                                  "odometry at their stamp.", ge=1, le=10000)
     graph_path: str = _p("", "Pose-graph file: reloaded at start when it exists, written by the "
                          "lc2/save_graph service and at shutdown; '' = no persistence.")
-    path_period_s: float = _p(1.0, "lc2/path (all corrected keyframes) is published after every "
-                              "loop update and at this period while keyframes are added, seconds.",
+    path_period_s: float = _p(1.0, "lc2/path (all corrected keyframes) and lc2/loops are "
+                              "published at this period while keyframes or loops are added, "
+                              "seconds.",
                               gt=0.0)
     pose_graph_solver: str = _p("process", "Where the pose-graph node solves: 'process' (a child "
                                 "process, so no solve stalls the nodes) or 'inline' (in its "
