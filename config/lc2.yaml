@@ -134,6 +134,7 @@
       pending_candidates: 20  # Loop-candidate messages held while waiting for the odometry at their stamp. [>= 1, <= 10000]
       graph_path: ''  # Pose-graph file: reloaded at start when it exists, written by the lc2/save_graph service and at shutdown; '' = no persistence.
       path_period_s: 1.0  # lc2/path (all corrected keyframes) and lc2/loops are published at this period while keyframes or loops are added, seconds. [> 0.0]
+      path_max_poses: 10000  # lc2/path holds at most this many keyframes, evenly spaced (the first and latest always): a day's drive would otherwise be rebuilt in full every path_period_s; 0 = all. [>= 0, <= 10000000]
       pose_graph_solver: process  # Where the pose-graph node solves: 'process' (a child process, so no solve stalls the nodes) or 'inline' (in its callbacks). [one of process|inline]
       solver_timeout_s: 30.0  # Longest wait for the pose-graph worker (start, services, graph load / save); a late request is withdrawn, seconds. [> 0.0, <= 3600.0]
       correction_event_m: 0.2  # A solution that moves the corrected pose by more than this is announced ('correction' on lc2/localization_event), metres. [>= 0.0]

@@ -376,6 +376,10 @@ class NodesConfig:
                               "published at this period while keyframes or loops are added, "
                               "seconds.",
                               gt=0.0)
+    path_max_poses: int = _p(10000, "lc2/path holds at most this many keyframes, evenly "
+                             "spaced (the first and latest always): a day's drive would "
+                             "otherwise be rebuilt in full every path_period_s; 0 = all.",
+                             ge=0, le=10000000)
     pose_graph_solver: str = _p("process", "Where the pose-graph node solves: 'process' (a child "
                                 "process, so no solve stalls the nodes) or 'inline' (in its "
                                 "callbacks).", choices=("process", "inline"))

@@ -146,14 +146,17 @@ class GraphView:
     """The corrected keyframes and the loops, for ``lc2/path`` and ``lc2/loops``.
 
     Attributes:
-        stamps: (N,) keyframe stamps, seconds.
-        poses: (N, 4, 4) corrected keyframes ``T_map_base``.
+        stamps: (N,) stamps of the keyframes in the view, seconds.
+        poses: (N, 4, 4) their corrected poses ``T_map_base``: every keyframe, or at most
+            ``nodes.path_max_poses`` of them evenly spaced (the first and latest always).
         loops: every loop record (copies in the parent, as the child sends them).
+        loop_xyz: (L, 3) the corrected position of each loop's keyframe.
     """
 
     stamps: np.ndarray
     poses: np.ndarray
     loops: list[LoopRecord]
+    loop_xyz: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -218,15 +221,21 @@ def start_stage(cfg: Config, path: str) -> tuple[PoseGraphStage, str]:
                                         f"{count_loops(graph.loops).accepted} accepted loops")
 
 
-def _view(stage: PoseGraphStage) -> GraphView:
+def _view(stage: PoseGraphStage, max_poses: int) -> GraphView:
     graph = stage.graph
-    return GraphView(np.asarray(graph.stamps, dtype=np.float64).copy(),
-                     stage.corrected_keyframes(), list(graph.loops))
+    stamps, poses, loops = np.asarray(graph.stamps, dtype=np.float64), \
+        stage.corrected_keyframes(), list(graph.loops)
+    loop_xyz = poses[[r.keyframe for r in loops], :3, 3].reshape(-1, 3)
+    if 0 < max_poses < len(poses):  # a long drive: a path cheap to send and to build
+        keep = np.unique(np.linspace(0, len(poses) - 1, max_poses).round().astype(np.int64))
+        stamps, poses = stamps[keep], poses[keep]
+    return GraphView(stamps.copy(), poses, loops, loop_xyz)
 
 
-def handle(stage: PoseGraphStage, seq: int, req: Request) -> Reply:
+def handle(stage: PoseGraphStage, seq: int, req: Request, max_poses: int = 0) -> Reply:
     """Serve one request on ``stage`` (the child's loop and :class:`InlineSolver` both call
-    this: the same code on the same input order gives the same decisions).
+    this: the same code on the same input order gives the same decisions). A view holds at
+    most ``max_poses`` keyframes (0: all; see :class:`GraphView`).
 
     An :class:`~lc2_core.errors.Lc2Error` (and, for the caller to report, any other
     exception) raised by the stage is returned in :attr:`Reply.error`.
@@ -276,17 +285,17 @@ def handle(stage: PoseGraphStage, seq: int, req: Request) -> Reply:
     except Exception as exc:  # reported: the caller counts or raises it
         return _reply(stage, seq, req.kind, False, False, error=ErrorInfo.of(exc))
     view = bool(out.pop("view", False)) or req.kind in _VIEW_KINDS
-    return _reply(stage, seq, req.kind, changed, view, **out)
+    return _reply(stage, seq, req.kind, changed, view, max_poses, **out)
 
 
 def _reply(stage: PoseGraphStage, seq: int, kind: str, changed: bool, view: bool,
-           **fields: Any) -> Reply:
+           max_poses: int = 0, **fields: Any) -> Reply:
     graph = stage.graph
     n = len(graph)
     latest = stage.latest() if changed and n else None
     return Reply(seq, kind, map_to_odom=stage.map_to_odom.copy(), state=str(graph.state),
                  keyframes=n, last_stamp_ns=round(graph.stamps[-1] * 1e9) if n else -1,
-                 latest=latest, view=_view(stage) if view else None, **fields)
+                 latest=latest, view=_view(stage, max_poses) if view else None, **fields)
 
 
 class InlineSolver:
@@ -296,6 +305,7 @@ class InlineSolver:
 
     def __init__(self, cfg: Config, path: str = "") -> None:
         self.stage, self.message = start_stage(cfg, path)
+        self._max_poses = cfg.nodes.path_max_poses
         self._seq = 0
         self._out: deque[Reply] = deque()
         #: the start reply (request 0), as :attr:`SolverProcess.first`
@@ -304,7 +314,7 @@ class InlineSolver:
     def submit(self, req: Request) -> int:
         """Serve ``req`` now; returns its number (its reply waits in :meth:`replies`)."""
         self._seq += 1
-        self._out.append(handle(self.stage, self._seq, req))
+        self._out.append(handle(self.stage, self._seq, req, self._max_poses))
         return self._seq
 
     def replies(self) -> list[Reply]:
@@ -340,7 +350,8 @@ def _serve(cfg: Config, path: str, requests: Connection, replies: Connection,
     except Exception as exc:
         replies.send(Reply(0, "start", error=ErrorInfo.of(exc)))
         return
-    replies.send(_reply(stage, 0, "start", True, True, message=message))
+    max_poses = cfg.nodes.path_max_poses
+    replies.send(_reply(stage, 0, "start", True, True, max_poses, message=message))
     queue: deque[tuple[int, Request]] = deque()
     while True:
         try:
@@ -366,7 +377,7 @@ def _serve(cfg: Config, path: str, requests: Connection, replies: Connection,
             replies.send(Reply(seq, "stop"))
             return
         try:
-            reply = handle(stage, seq, req)
+            reply = handle(stage, seq, req, max_poses)
         except Exception as exc:  # a bug while building the reply: report it, carry on
             reply = Reply(seq, req.kind, error=ErrorInfo.of(exc))
         try:

@@ -83,7 +83,7 @@ from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Duration
-from geometry_msgs.msg import Point, PoseStamped, PoseWithCovarianceStamped, TransformStamped
+from geometry_msgs.msg import Point, PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -98,7 +98,7 @@ from lc2_core.config import Config
 from lc2_core.errors import Lc2Error, MessageError, StampError
 from lc2_core.geometry import rotation_angle
 from lc2_core.keyframes import OdometryGate, StampedPose
-from lc2_core.msgs import pose_to_matrix
+from lc2_core.msgs import path_cdr, pose_to_matrix
 from lc2_core.posegraph.candidates import LoopCandidate
 from lc2_core.posegraph.online import (
     LocalizationState,
@@ -634,13 +634,12 @@ class PoseGraphNode(Lc2Node):
 
     def _publish_path(self, view: GraphView | None) -> None:
         self._path_dirty = False
-        frame = self.cfg.nodes.map_frame
-        msg = PathMsg(header=make_header(self._last_stamp_ns, frame))
-        if view is not None:
-            for stamp, pose in zip(view.stamps, view.poses, strict=True):
-                msg.poses.append(PoseStamped(header=make_header(round(stamp * 1e9), frame),
-                                             pose=matrix_to_pose(pose)))
-        self.pub_path.publish(msg)
+        # serialized in bulk (lc2_core.msgs.path_cdr): rclpy message objects cost 40 us a
+        # pose of this thread, 0.4 s for a path of 10 000
+        stamps = np.zeros(0) if view is None else view.stamps
+        poses = np.zeros((0, 4, 4)) if view is None else view.poses
+        self.pub_path.publish(path_cdr(self._last_stamp_ns, self.cfg.nodes.map_frame,
+                                       np.round(stamps * 1e9).astype(np.int64), poses))
         self.diag.published("lc2/path")
 
     def _publish_loops(self, view: GraphView) -> None:
@@ -648,10 +647,9 @@ class PoseGraphNode(Lc2Node):
         self._loops_dirty = False
         frame = self.cfg.nodes.map_frame
         out = MarkerArray()
-        for i, rec in enumerate(view.loops):
+        for i, (rec, a) in enumerate(zip(view.loops, view.loop_xyz, strict=True)):
             m = Marker(header=make_header(round(rec.candidate.query_stamp * 1e9), frame),
                        ns="lc2_loops", id=i, type=Marker.ARROW, action=Marker.ADD)
-            a = view.poses[rec.keyframe, :3, 3]
             m.points = [Point(x=float(a[0]), y=float(a[1]), z=float(a[2])),
                         Point(x=rec.candidate.x, y=rec.candidate.y, z=rec.candidate.z)]
             m.scale.x, m.scale.y, m.scale.z = 0.2, 0.5, 0.5

@@ -219,3 +219,23 @@ def test_worker_does_not_outlive_its_parent() -> None:
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_a_long_path_is_sent_evenly_thinned() -> None:
+    """nodes.path_max_poses: a view of more keyframes holds that many, evenly spaced with the
+    first and latest, and every loop keeps its own keyframe's corrected position."""
+    cfg = config_from_dict({"pose_graph": {"online_min_span_m": 30.0, "consistency_gate": False},
+                            "nodes": {"path_max_poses": 20}})
+    solver = InlineSolver(cfg)
+    replies = _run(solver, [*_stream(), Request("view")])
+    view = replies[-1].view
+    assert view is not None
+    full = solver.stage.corrected_keyframes()
+    assert len(full) > 100 and len(view.poses) == 20
+    np.testing.assert_allclose(view.poses[[0, -1]], full[[0, -1]], atol=1e-12)
+    gaps = np.diff([int(np.argmin(np.abs(solver.stage.graph.stamps - t))) for t in view.stamps])
+    step = (len(full) - 1) / 19
+    assert step - 1 <= gaps.min() and gaps.max() <= step + 1
+    assert len(view.loops) == len(view.loop_xyz) > 20
+    np.testing.assert_allclose(view.loop_xyz,
+                               full[[r.keyframe for r in view.loops], :3, 3], atol=1e-12)

@@ -8,6 +8,7 @@ from sensor_msgs.msg import Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
 from lc2_core.errors import MessageError
+from lc2_core.geometry import yaw_matrix
 from lc2_ros.conversions import (
     array_to_cloud,
     array_to_image,
@@ -17,6 +18,7 @@ from lc2_ros.conversions import (
     image_to_depth,
     make_header,
     matrix_to_odometry,
+    matrix_to_pose,
     matrix_to_transform,
     ns_to_stamp,
     odometry_to_matrix,
@@ -166,3 +168,38 @@ def test_odometry_and_transform_round_trip() -> None:
     tf = matrix_to_transform(t, make_header(5, "map"), "odom")
     np.testing.assert_allclose(transform_to_matrix(tf.transform), t, atol=1e-12)
     assert stamp_to_ns(ns_to_stamp(1_700_000_000_123_456_789)) == 1_700_000_000_123_456_789
+
+
+@pytest.mark.parametrize("frame", ["map", "m", "world_frame"])
+@pytest.mark.parametrize("n", [0, 1, 2, 5])
+def test_a_path_serialized_in_bulk_is_the_message_rclpy_builds(frame: str, n: int) -> None:
+    """lc2_core.msgs.path_cdr: the bytes deserialize (rclpy) to the Path built from message
+    objects, for frame names whose lengths put the first pose at each alignment (the bytes
+    differ only in padding, which rclpy leaves uninitialised, and in the quaternions' last
+    bit), and are as long."""
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Path as PathMsg
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from lc2_core.msgs import path_cdr
+
+    rng = np.random.default_rng(n)
+    poses = np.array([yaw_matrix(rng.uniform(-3, 3), tuple(rng.normal(0, 50, 3)))
+                      for _ in range(n)]).reshape(-1, 4, 4)
+    stamps = 5 * 10**9 + np.arange(n, dtype=np.int64) * 123_456_789
+    ref = PathMsg(header=make_header(7 * 10**9 + 42, frame))
+    for s, p in zip(stamps, poses, strict=True):
+        ref.poses.append(PoseStamped(header=make_header(int(s), frame), pose=matrix_to_pose(p)))
+    raw = path_cdr(7 * 10**9 + 42, frame, stamps, poses)
+    assert len(raw) == len(serialize_message(ref))
+    back = deserialize_message(raw, PathMsg)
+    assert back.header == ref.header and len(back.poses) == n
+    for got, want in zip(back.poses, ref.poses, strict=True):
+        assert got.header == want.header
+        got_p, want_p = got.pose, want.pose
+        assert (got_p.position.x, got_p.position.y, got_p.position.z) == (
+            want_p.position.x, want_p.position.y, want_p.position.z)
+        np.testing.assert_allclose(
+            [got_p.orientation.x, got_p.orientation.y, got_p.orientation.z, got_p.orientation.w],
+            [want_p.orientation.x, want_p.orientation.y, want_p.orientation.z,
+             want_p.orientation.w], atol=1e-15)
