@@ -7,8 +7,10 @@ import itertools
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from lc2_core.geometry import se3_inverse, yaw_matrix
 from lc2_core.realdata import MISSING_REAL_DATA, real_data_dir
 
 # Keep ROS discovery on this host and give this test session its own domain, so parallel
@@ -165,3 +167,35 @@ def _typed_bag(path: Path, n: int = 5) -> Path:
 def typed_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """:func:`_typed_bag` written once per test session."""
     return _typed_bag(tmp_path_factory.mktemp("typed") / "bag")
+
+
+def _staircase(n: int, seed: int = 0, drift_deg: float = 0.3, bias_deg: float = 0.01,
+               drift_seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Ground truth in 1 m steps along legs of 40-70 m, turning left or right (a drive whose
+    loops pin a rigid fit, so the odometry-consistency gate judges them), and an odometry
+    starting 20 deg and (5, -3) m off with a yaw random walk of ``drift_deg`` per sqrt(m)
+    and a bias of ``bias_deg`` per m (the walk drawn after the route from the same
+    generator, or from ``drift_seed``'s own)."""
+    rng = np.random.default_rng(seed)
+    poses, yaw, p, turn = [], 0.0, np.zeros(3), 1.0
+    while len(poses) < n:
+        for _ in range(int(rng.uniform(40, 70))):
+            poses.append(yaw_matrix(yaw, tuple(p)))
+            p = p + np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        yaw += turn * np.pi / 2
+        turn = -turn if rng.random() < 0.7 else turn
+    gt = np.stack(poses[:n])
+    rel = se3_inverse(gt[:-1]) @ gt[1:]
+    walk = rng if drift_seed is None else np.random.default_rng(drift_seed)
+    odom = [yaw_matrix(np.radians(20.0), (5.0, -3.0, 0.0)) @ gt[0]]
+    for r in rel:
+        odom.append(odom[-1] @ yaw_matrix(np.radians(bias_deg)
+                                          + walk.normal(0, np.radians(drift_deg))) @ r)
+    return gt, np.stack(odom)
+
+
+@pytest.fixture(scope="session")
+def staircase():
+    """The :func:`_staircase` drive generator (a fixture: test modules cannot import
+    siblings)."""
+    return _staircase

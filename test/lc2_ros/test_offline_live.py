@@ -119,31 +119,8 @@ def test_offline_equals_live(self_database, own_ros_domain: int, tmp_path: Path)
     assert np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) < 2.0
 
 
-def _staircase(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Ground truth in 1 m steps along legs of 40-70 m turning left or right (a drive whose
-    loops pin a rigid fit, so the odometry-consistency gate judges them), and an odometry
-    starting 20 deg and (5, -3) m off with a yaw random walk and bias."""
-    from lc2_core.geometry import se3_inverse, yaw_matrix
-
-    rng = np.random.default_rng(seed)
-    poses, yaw, p, turn = [], 0.0, np.zeros(3), 1.0
-    while len(poses) < n:
-        for _ in range(int(rng.uniform(40, 70))):
-            poses.append(yaw_matrix(yaw, tuple(p)))
-            p = p + np.array([np.cos(yaw), np.sin(yaw), 0.0])
-        yaw += turn * np.pi / 2
-        turn = -turn if rng.random() < 0.7 else turn
-    gt = np.stack(poses[:n])
-    rel = se3_inverse(gt[:-1]) @ gt[1:]
-    odom = [yaw_matrix(np.radians(20.0), (5.0, -3.0, 0.0)) @ gt[0]]
-    for r in rel:
-        odom.append(odom[-1] @ yaw_matrix(np.radians(0.01) + rng.normal(0, np.radians(0.3)))
-                    @ r)
-    return gt, np.stack(odom)
-
-
 @pytest.mark.timeout(120)
-def test_gate_decisions_live_equal_offline(ros) -> None:
+def test_gate_decisions_live_equal_offline(ros, staircase) -> None:
     """With the odometry-consistency gate on, the pose-graph node (over ROS, its core in the
     worker process: ``nodes.pose_graph_solver: process``) and the same core fed the same
     messages offline make the same decision on every loop of a 50 % random-false stream on
@@ -162,7 +139,7 @@ def test_gate_decisions_live_equal_offline(ros) -> None:
     from lc2_ros.conversions import array_to_cloud, make_header, matrix_to_odometry
     from lc2_ros.pose_graph_node import PoseGraphNode
 
-    gt, odom = _staircase(420)
+    gt, odom = staircase(420)
     rng = np.random.default_rng(1)
     db_gt = gt[::5, :3, 3] + rng.normal(0, 1.5, (len(gt[::5]), 3)) * [1, 1, 0]
     tags = db_gt + rng.normal(0, 2.5, db_gt.shape)

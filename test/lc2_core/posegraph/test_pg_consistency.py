@@ -16,7 +16,7 @@ import pytest
 
 from lc2_core.config import PoseGraphConfig
 from lc2_core.evaluation.trajectory_metrics import ate_rmse
-from lc2_core.geometry import se3_inverse, yaw_matrix
+from lc2_core.geometry import yaw_matrix
 from lc2_core.posegraph import GeotagLoop, build_geotag_graph, solve
 from lc2_core.posegraph.adversarial import ADVERSARIAL_KINDS, adversarial_candidates
 from lc2_core.posegraph.consistency import odometry_consistency
@@ -25,28 +25,9 @@ from lc2_core.posegraph.online import LoopStatus
 CFG = PoseGraphConfig()
 
 
-def _staircase(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Ground truth (1 m steps, ~900 m) and odometry with a yaw random walk and bias."""
-    rng = np.random.default_rng(seed)
-    poses, yaw, p = [], 0.0, np.zeros(3)
-    turn = 1.0
-    while len(poses) < 900:
-        for _ in range(int(rng.uniform(40, 70))):
-            poses.append(yaw_matrix(yaw, tuple(p)))
-            p = p + np.array([np.cos(yaw), np.sin(yaw), 0.0])
-        yaw += turn * np.pi / 2
-        turn = -turn if rng.random() < 0.7 else turn
-    gt = np.stack(poses[:900])
-    rel = se3_inverse(gt[:-1]) @ gt[1:]
-    odom, bias = [yaw_matrix(np.radians(20.0), (5.0, -3.0, 0.0)) @ gt[0]], np.radians(0.01)
-    for r in rel:
-        odom.append(odom[-1] @ yaw_matrix(bias + rng.normal(0, np.radians(0.3))) @ r)
-    return gt, np.stack(odom)
-
-
 @pytest.fixture(scope="module")
-def town() -> dict[str, np.ndarray]:
-    gt, odom = _staircase()
+def town(staircase) -> dict[str, np.ndarray]:
+    gt, odom = staircase(900)
     rng = np.random.default_rng(1)
     db_idx = np.arange(0, len(gt), 5)
     db_gt = gt[db_idx, :3, 3] + rng.normal(0, 1.5, (len(db_idx), 3)) * [1, 1, 0]  # other lane

@@ -18,7 +18,6 @@ import pytest
 
 from lc2_core.config import PoseGraphConfig
 from lc2_core.evaluation.trajectory_metrics import ate_rmse
-from lc2_core.geometry import se3_inverse, yaw_matrix
 from lc2_core.posegraph import GeotagLoop, build_geotag_graph, solve
 from lc2_core.posegraph.adversarial import adversarial_candidates
 from lc2_core.posegraph.errors import PoseGraphError
@@ -30,36 +29,14 @@ ADAPT = dataclasses.replace(FIXED, adapt_odom_rot_sigma=True)
 MIN_ROT_SIGMA = STIFF_FRACTION * MAX_ROT_SIGMA  # the stiff end and the fallback: 0.01
 
 
-def _staircase(n: int, drift_deg: float, seed: int, drift_seed: int,
-               bias_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Ground truth and odometry: yaw random walk ``drift_deg`` per sqrt(m), ``bias_deg``
-    per m, a 20 deg / 5 m offset of the odometry frame."""
-    rng = np.random.default_rng(seed)
-    poses, yaw, p, turn = [], 0.0, np.zeros(3), 1.0
-    while len(poses) < n:
-        for _ in range(int(rng.uniform(40, 70))):
-            poses.append(yaw_matrix(yaw, tuple(p)))
-            p = p + np.array([np.cos(yaw), np.sin(yaw), 0.0])
-        yaw += turn * np.pi / 2
-        turn = -turn if rng.random() < 0.7 else turn
-    gt = np.stack(poses[:n])
-    rel = se3_inverse(gt[:-1]) @ gt[1:]
-    walk = np.random.default_rng(drift_seed)
-    odom = [yaw_matrix(np.radians(20.0), (5.0, -3.0, 0.0)) @ gt[0]]
-    for r in rel:
-        odom.append(odom[-1] @ yaw_matrix(np.radians(bias_deg)
-                                          + walk.normal(0, np.radians(drift_deg))) @ r)
-    return gt, np.stack(odom)
-
-
-def test_recovers_the_drift_rate_and_the_target_noise() -> None:
+def test_recovers_the_drift_rate_and_the_target_noise(staircase) -> None:
     """0.2 deg per sqrt(m) and 2 m target noise: over six drift realizations the median
     rate is within 2x of the truth (one realization of a random walk varies by ~3x either
     way) and the noise within 15 % every time; the sigma follows the rate."""
     q_true = math.radians(0.2) ** 2
     ratios = []
     for k in range(6):
-        gt, odom = _staircase(900, 0.2, seed=0, drift_seed=100 + k)
+        gt, odom = staircase(900, 0, 0.2, 0.0, drift_seed=100 + k)
         kf = np.arange(3, 900, 5)
         tgt = gt[kf, :2, 3] + np.random.default_rng(k).normal(0, 2.0, (len(kf), 2))
         est = estimate_odom_rot_sigma(odom, kf, tgt, CFG.loop_sigma)
@@ -76,8 +53,8 @@ def test_recovers_the_drift_rate_and_the_target_noise() -> None:
     assert 0.0005 <= tight.rot_sigma <= 0.005
 
 
-def test_no_drift_reads_as_none_and_too_few_loops_fall_back() -> None:
-    gt, odom = _staircase(900, 0.0, seed=0, drift_seed=0)
+def test_no_drift_reads_as_none_and_too_few_loops_fall_back(staircase) -> None:
+    gt, odom = staircase(900, 0, 0.0, 0.0, drift_seed=0)
     kf = np.arange(3, 900, 5)
     tgt = gt[kf, :2, 3] + np.random.default_rng(0).normal(0, 3.0, (len(kf), 2))
     est = estimate_odom_rot_sigma(odom, kf, tgt, CFG.loop_sigma)
@@ -95,10 +72,10 @@ def test_no_drift_reads_as_none_and_too_few_loops_fall_back() -> None:
         estimate_odom_rot_sigma(odom, np.array([len(odom)] * 10), tgt[:10], CFG.loop_sigma)
 
 
-def test_noisy_targets_do_not_bend_a_good_odometry() -> None:
+def test_noisy_targets_do_not_bend_a_good_odometry(staircase) -> None:
     """Targets with 4 m noise on an odometry good to 0.1 m: the paper's sigma lets them
     bend it (about 3x its error), the estimated one keeps it."""
-    gt, odom = _staircase(400, 0.03, seed=2, drift_seed=2, bias_deg=0.002)
+    gt, odom = staircase(400, 2, 0.03, 0.002, drift_seed=2)
     kf = np.arange(3, 400, 8)
     tgt = gt[kf, :3, 3].copy()
     tgt[:, :2] += np.random.default_rng(2).normal(0, 4.0, (len(kf), 2))
@@ -118,12 +95,12 @@ def test_noisy_targets_do_not_bend_a_good_odometry() -> None:
     assert kept.odom_rot_sigma == 0.05 and kept.stiffness is None
 
 
-def test_an_all_false_stream_with_the_estimator_on_keeps_the_odometry() -> None:
+def test_an_all_false_stream_with_the_estimator_on_keeps_the_odometry(staircase) -> None:
     """Random wrong matches on a good odometry: with the consistency gate's chance test off
     (``consistency_nfa`` huge), 6 slip through the gate and the information test; with the
     paper's sigma they bend the drive (1.5x the odometry's error), with the estimate (too
     few loops: the fallback) it stays at the odometry's. The default gate refuses all."""
-    gt, odom = _staircase(400, 0.03, seed=2, drift_seed=2, bias_deg=0.002)
+    gt, odom = staircase(400, 2, 0.03, 0.002, drift_seed=2)
     rng = np.random.default_rng(2)
     q = np.arange(3, 400, 8)
     db_gt = gt[::5, :3, 3]
@@ -143,14 +120,15 @@ def test_an_all_false_stream_with_the_estimator_on_keeps_the_odometry() -> None:
     assert ate_rmse(adapted.poses, gt) <= 1.05 * ate_odom
 
 
-def test_the_online_graph_uses_the_sigma_its_bootstrap_chose(tmp_path: Path) -> None:
+def test_the_online_graph_uses_the_sigma_its_bootstrap_chose(tmp_path: Path, staircase
+                                                             ) -> None:
     """Online, the batch bootstrap chooses the sigma and iSAM2's odometry factors take it
     (the information test of every later loop uses that chain); it is saved with the graph
     and resumed; with the setting off the configured sigma stays."""
     from lc2_core.posegraph.candidates import LoopCandidate
     from lc2_core.posegraph.online import OnlinePoseGraph
 
-    gt, odom = _staircase(400, 0.03, seed=2, drift_seed=2, bias_deg=0.002)
+    gt, odom = staircase(400, 2, 0.03, 0.002, drift_seed=2)
     kf = set(range(3, 400, 8))
     noise = np.random.default_rng(2).normal(0, 4.0, (400, 2))
 
@@ -191,7 +169,7 @@ def test_the_online_graph_uses_the_sigma_its_bootstrap_chose(tmp_path: Path) -> 
 
 
 def test_the_online_graph_re_estimates_as_its_loops_double(
-        caplog: pytest.LogCaptureFixture) -> None:
+        staircase, caplog: pytest.LogCaptureFixture) -> None:
     """A drifting odometry (0.3 deg per sqrt(m)) whose early bootstraps cannot yet tell
     its drift from the targets' noise (19 and 38 loops: the stiff end): re-solving each
     time the accepted loops double reaches the batch solve's sigma and trajectory (without
@@ -203,7 +181,7 @@ def test_the_online_graph_re_estimates_as_its_loops_double(
     from lc2_core.posegraph.online import OnlinePoseGraph
 
     n = 1000
-    gt, odom = _staircase(n, 0.3, seed=2, drift_seed=2)
+    gt, odom = staircase(n, 2, 0.3, 0.0, drift_seed=2)
     kf = list(range(3, n, 8))
     noise = np.random.default_rng(2).normal(0, 2.0, (n, 2))
     xyz = np.c_[gt[:, :2, 3] + noise, gt[:, 2, 3]]
