@@ -103,7 +103,7 @@
       consistency_min_extent_m: 20.0  # Consistency gate: the agreeing loops' keyframes must spread this far across their main direction, metres. [>= 0.0]
       consistency_min_turn_deg: 30.0  # Consistency gate: the agreeing loops' keyframes' odometry headings must span this, degrees (the robot turned). [>= 0.0, <= 180.0]
       consistency_ambiguity: 0.25  # Consistency gate: a window whose left-out loops make a second fit with this fraction of the best fit's loops is ambiguous (all refused). [> 0.0, <= 1.0]
-      consistency_nfa: 0.01  # Consistency gate: a fit counts only when geotags scattered at random over the window's area would agree with some fit as closely less often than this (number of false alarms; larger = looser agreements count). [> 0.0]
+      consistency_nfa: 0.01  # Consistency gate: a fit counts only when random geotags would agree as closely less often than this (number of false alarms). [> 0.0]
       lost_after_loops: 10  # Localization state: lost once this many judged loops in a row (after the last accepted one) disagree with the solution. [>= 1, <= 100000]
       max_loops_per_keyframe: 20  # Loop candidates kept per keyframe; more are dropped (counted as loops_per_keyframe), so a flood cannot grow the graph without bound. [>= 1, <= 100000]
       online_check_every: 10  # Online: rerun the rejection every this many keyframes (and whenever loops are pending). [>= 1]
@@ -134,7 +134,7 @@
       pending_candidates: 20  # Loop-candidate messages held while waiting for the odometry at their stamp. [>= 1, <= 10000]
       graph_path: ''  # Pose-graph file: reloaded at start when it exists, written by the lc2/save_graph service and at shutdown; '' = no persistence.
       path_period_s: 1.0  # lc2/path (all corrected keyframes) and lc2/loops are published at this period while keyframes or loops are added, seconds. [> 0.0]
-      path_max_poses: 10000  # lc2/path holds at most this many keyframes, evenly spaced (the first and latest always): a day's drive would otherwise be rebuilt in full every path_period_s; 0 = all. [>= 0, <= 10000000]
+      path_max_poses: 10000  # lc2/path holds at most this many keyframes, evenly spaced (the first and latest always); 0 = all. [>= 0, <= 10000000]
       pose_graph_solver: process  # Where the pose-graph node solves: 'process' (a child process, so no solve stalls the nodes) or 'inline' (in its callbacks). [one of process|inline]
       solver_timeout_s: 30.0  # Longest wait for the pose-graph worker (start, services, graph load / save); a late request is withdrawn, seconds. [> 0.0, <= 3600.0]
       correction_event_m: 0.2  # A solution that moves the corrected pose by more than this is announced ('correction' on lc2/localization_event), metres. [>= 0.0]

@@ -301,10 +301,9 @@ class PoseGraphConfig:
                                       "a second fit with this fraction of the best fit's loops is "
                                       "ambiguous (all refused).",
                                       gt=0.0, le=1.0)
-    consistency_nfa: float = _p(0.01, "Consistency gate: a fit counts only when geotags "
-                                "scattered at random over the window's area would agree with "
-                                "some fit as closely less often than this (number of false "
-                                "alarms; larger = looser agreements count).", gt=0.0)
+    consistency_nfa: float = _p(0.01, "Consistency gate: a fit counts only when random "
+                                "geotags would agree as closely less often than this (number "
+                                "of false alarms).", gt=0.0)
     lost_after_loops: int = _p(10, "Localization state: lost once this many judged loops in "
                                "a row (after the last accepted one) disagree with the "
                                "solution.", ge=1, le=100000)
@@ -377,8 +376,7 @@ class NodesConfig:
                               "seconds.",
                               gt=0.0)
     path_max_poses: int = _p(10000, "lc2/path holds at most this many keyframes, evenly "
-                             "spaced (the first and latest always): a day's drive would "
-                             "otherwise be rebuilt in full every path_period_s; 0 = all.",
+                             "spaced (the first and latest always); 0 = all.",
                              ge=0, le=10000000)
     pose_graph_solver: str = _p("process", "Where the pose-graph node solves: 'process' (a child "
                                 "process, so no solve stalls the nodes) or 'inline' (in its "

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -42,6 +43,8 @@ def test_handlers_come_back_when_the_block_raises() -> None:
     # and SIGINT is a KeyboardInterrupt again, as before the block
     with pytest.raises(KeyboardInterrupt):
         os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(200):  # the handler runs in the main thread at its next check (a
+            time.sleep(0.01)  # loaded machine delivered it after the block had ended)
 
 
 #: a child that reports how it ended: SIGINT -> exit 3 (a clean stop), or ignores signals.
