@@ -24,9 +24,9 @@ retrieval node's PointCloud2 table). Publishes, all in ``nodes.map_frame``:
   while keyframes or loops were added, and at once after an initial pose, reset, relocalize
   or load (a path of thousands of poses is neither sent by the worker nor rebuilt per
   keyframe or loop: at 100k keyframes that is 13 MB per loop);
-* ``lc2/loops`` visualization_msgs/MarkerArray: one arrow per loop from its corrected
-  keyframe to its geotag, green accepted, red rejected, yellow pending; with the path, when
-  loops were added since the last one.
+* ``lc2/loops`` visualization_msgs/MarkerArray: a segment per loop from its corrected
+  keyframe to its geotag, one LINE_LIST marker per status (green accepted, red rejected,
+  yellow pending); with the path, when loops were added since the last one.
 
 Persistence: with ``nodes.graph_path`` set, the graph is reloaded at start when the file
 exists (a corrupt file is a fatal error naming it), saved by the ``lc2/save_graph`` service
@@ -82,7 +82,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import Point, PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
@@ -643,20 +642,25 @@ class PoseGraphNode(Lc2Node):
         self.diag.published("lc2/path")
 
     def _publish_loops(self, view: GraphView) -> None:
-        """All loops as arrows keyframe -> geotag, coloured by status."""
+        """All loops as segments keyframe -> geotag, one LINE_LIST marker per status (ids 0-2:
+        pending yellow, accepted green, rejected red; DELETE when a status has none): three
+        markers however many loops. One arrow marker per loop cost ~42 us to build and as
+        much to publish, holding every node's GIL (~45 ms per update in the demo)."""
         self._loops_dirty = False
-        frame = self.cfg.nodes.map_frame
+        ends: dict[LoopStatus, list[Point]] = {status: [] for status in _COLORS}
+        for rec, a in zip(view.loops, view.loop_xyz, strict=True):
+            c = rec.candidate
+            ends[rec.status] += [Point(x=float(a[0]), y=float(a[1]), z=float(a[2])),
+                                 Point(x=c.x, y=c.y, z=c.z)]
+        header = make_header(self._last_stamp_ns, self.cfg.nodes.map_frame)
         out = MarkerArray()
-        for i, (rec, a) in enumerate(zip(view.loops, view.loop_xyz, strict=True)):
-            m = Marker(header=make_header(round(rec.candidate.query_stamp * 1e9), frame),
-                       ns="lc2_loops", id=i, type=Marker.ARROW, action=Marker.ADD)
-            m.points = [Point(x=float(a[0]), y=float(a[1]), z=float(a[2])),
-                        Point(x=rec.candidate.x, y=rec.candidate.y, z=rec.candidate.z)]
-            m.scale.x, m.scale.y, m.scale.z = 0.2, 0.5, 0.5
-            m.color.r, m.color.g, m.color.b = _COLORS[rec.status]
+        for i, (status, points) in enumerate(ends.items()):
+            m = Marker(header=header, ns="lc2_loops", id=i, type=Marker.LINE_LIST,
+                       action=Marker.ADD if points else Marker.DELETE, points=points)
+            m.scale.x = 0.2
+            m.color.r, m.color.g, m.color.b = _COLORS[status]
             m.color.a = 0.9
             m.pose.orientation.w = 1.0
-            m.lifetime = Duration()
             out.markers.append(m)
         self.pub_loops.publish(out)
         self.diag.published("lc2/loops")

@@ -17,7 +17,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from tf2_msgs.msg import TFMessage
-from visualization_msgs.msg import MarkerArray
+from visualization_msgs.msg import Marker, MarkerArray
 
 from lc2_core import candidate_table
 from lc2_core.geometry import yaw_matrix
@@ -146,6 +146,9 @@ def test_loops_correct_the_drift(ros: Any) -> None:
     assert ros.spin_until(lambda: len(paths[-1].poses) == len(node.stage.graph), 5.0)
     status = {tuple(round(v, 2) for v in (m.color.r, m.color.g)) for m in markers[-1].markers}
     assert (0.1, 0.9) in status  # accepted loops are green
+    # one segment per loop, in one LINE_LIST marker per status
+    assert {m.type for m in markers[-1].markers} == {Marker.LINE_LIST}
+    assert sum(len(m.points) for m in markers[-1].markers) == 2 * len(node.stage.graph.loops)
 
 
 def test_candidates_without_keyframe_and_bad_tables_are_dropped(ros: Any) -> None:
