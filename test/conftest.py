@@ -35,12 +35,14 @@ def rclpy_context():
     """One rclpy context per test, always shut down."""
     import rclpy
     from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
 
     from lc2_ros.middleware import use_shipped_profile
 
     use_shipped_profile()  # as lc2's own processes: one profile on both ends
     ctx = Context()
-    rclpy.init(context=ctx)
+    # no rclpy signal handlers in the test process (they would take its SIGINT over)
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
     try:
         yield ctx
     finally:

@@ -35,16 +35,22 @@ def test_a_signal_sets_the_flag_and_the_old_handlers_come_back() -> None:
 
 
 def test_handlers_come_back_when_the_block_raises() -> None:
-    before = signal.getsignal(signal.SIGINT)
-    with pytest.raises(RuntimeError, match="inside"), stop_on_signals((signal.SIGINT,)):
-        assert signal.getsignal(signal.SIGINT) is not before
-        raise RuntimeError("inside")
-    assert signal.getsignal(signal.SIGINT) is before
-    # and SIGINT is a KeyboardInterrupt again, as before the block
-    with pytest.raises(KeyboardInterrupt):
-        os.kill(os.getpid(), signal.SIGINT)
-        for _ in range(200):  # the handler runs in the main thread at its next check (a
-            time.sleep(0.01)  # loaded machine delivered it after the block had ended)
+    # from Python's own handler: in the whole suite an earlier library (rclpy's handlers)
+    # may have left another one behind, under which SIGINT raised nothing
+    ambient = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(RuntimeError, match="inside"), stop_on_signals((signal.SIGINT,)):
+            assert signal.getsignal(signal.SIGINT) is not signal.default_int_handler
+            raise RuntimeError("inside")
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        # and SIGINT is a KeyboardInterrupt again, as before the block
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(200):  # the handler runs in the main thread at its next check
+                time.sleep(0.01)
+    finally:
+        if ambient is not None:  # (None: set outside Python, nothing to put back)
+            signal.signal(signal.SIGINT, ambient)
 
 
 #: a child that reports how it ended: SIGINT -> exit 3 (a clean stop), or ignores signals.
