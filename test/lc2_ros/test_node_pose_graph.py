@@ -146,9 +146,11 @@ def test_loops_correct_the_drift(ros: Any) -> None:
     assert ros.spin_until(lambda: len(paths[-1].poses) == len(node.stage.graph), 5.0)
     status = {tuple(round(v, 2) for v in (m.color.r, m.color.g)) for m in markers[-1].markers}
     assert (0.1, 0.9) in status  # accepted loops are green
-    # one segment per loop, in one LINE_LIST marker per status
+    # one segment per loop, in one LINE_LIST marker per status (the last loop's follow on the
+    # next path timer)
+    assert ros.spin_until(lambda: sum(len(m.points) for m in markers[-1].markers)
+                          == 2 * len(node.stage.graph.loops), 5.0)
     assert {m.type for m in markers[-1].markers} == {Marker.LINE_LIST}
-    assert sum(len(m.points) for m in markers[-1].markers) == 2 * len(node.stage.graph.loops)
 
 
 def test_candidates_without_keyframe_and_bad_tables_are_dropped(ros: Any) -> None:
