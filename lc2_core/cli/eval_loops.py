@@ -152,16 +152,18 @@ def run_loops(args: argparse.Namespace) -> int:
     raw = doc["raw"]
     print(f"{args.session} vs {args.db_session} ({source}): {raw['n']} loops, raw precision "
           f"{raw['precision'] if raw['precision'] is None else round(raw['precision'], 3)}, "
-          f"odometry ATE {doc['ate_rmse_odom']:.2f} m, height {doc['height_rmse_odom']:.2f} m")
+          f"odometry ATE {doc['ate_rmse_odom']:.2f} m (map frame {doc['ate_map_rmse_odom']:.2f}"
+          f" m), height {doc['height_rmse_odom']:.2f} m")
     print(f"{'method':<14}{'accepted':>9}{'precision':>10}{'recall':>8}{'ATE m':>8}"
-          f"{'height m':>9}{'rot sigma':>10}{'s':>7}")
+          f"{'map m':>8}{'height m':>9}{'rot sigma':>10}{'s':>7}")
     for name, m in doc["methods"].items():
         prec = "-" if m["precision"] is None else f"{m['precision']:.3f}"
         rec = "-" if m["recall"] is None else f"{m['recall']:.3f}"
         # the odometry rotation sigma the solve used (chosen from the loops when adapted)
         sigma = f"{m['odom_rot_sigma']:.3f}" + ("*" if m["stiffness"] else "")
         print(f"{name:<14}{m['n_accepted']:>9}{prec:>10}{rec:>8}{m['ate_rmse']:>8.2f}"
-              f"{m['height_rmse']:>9.2f}{sigma:>10}{m['seconds']:>7.1f}")
+              f"{m['ate_map_rmse']:>8.2f}{m['height_rmse']:>9.2f}{sigma:>10}"
+              f"{m['seconds']:>7.1f}")
     if any(m["stiffness"] for m in doc["methods"].values()):
         print("* chosen from the accepted loops (pose_graph.adapt_odom_rot_sigma)")
     if regs is not None:

@@ -94,6 +94,9 @@ class LoopEvaluation:
                 "precision": tp / int(acc.sum()) if acc.any() else None,
                 "recall": tp / n_true if n_true else None,
                 "ate_rmse": ate_rmse(self.results[name].poses, self.gt),
+                # unaligned: a solution that moved the whole map frame onto wrong loops has
+                # the odometry's aligned ATE but not its map-frame error
+                "ate_map_rmse": ate_rmse(self.results[name].poses, self.gt, align=False),
                 "height_rmse": height_rmse(self.results[name].poses, self.gt),
                 "seconds": self.results[name].seconds,
                 "rounds": self.results[name].rounds,
@@ -103,6 +106,7 @@ class LoopEvaluation:
             }
         return {"raw": {"n": n, "n_true": n_true, "precision": n_true / n if n else None},
                 "methods": methods, "ate_rmse_odom": ate_rmse(self.odom, self.gt),
+                "ate_map_rmse_odom": ate_rmse(self.odom, self.gt, align=False),
                 "height_rmse_odom": height_rmse(self.odom, self.gt),
                 "n_keyframes": len(self.stamps), "candidates": self.source}
 

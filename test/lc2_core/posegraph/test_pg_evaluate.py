@@ -61,8 +61,12 @@ def test_eval_loops_with_registration(town: Path, tmp_path: Path,
     # the table prints the odometry rotation sigma each method's solve used, as the JSON
     for name, m in plain["methods"].items():
         row = next(ln for ln in printed.splitlines() if ln.startswith(name))
-        assert f"{m['odom_rot_sigma']:.3f}" in row.split()[6]
-        assert row.split()[6].endswith("*") == (m["stiffness"] is not None)
+        assert f"{m['odom_rot_sigma']:.3f}" in row.split()[7]
+        assert row.split()[7].endswith("*") == (m["stiffness"] is not None)
+        # the map-frame error, printed beside the aligned ATE: never below it (the aligned
+        # one is the least over rigid motions)
+        assert row.split()[5] == f"{m['ate_map_rmse']:.2f}"
+        assert m["ate_map_rmse"] >= m["ate_rmse"] - 1e-9
     reg = json.loads((tmp_path / "reg.json").read_text())
     assert "registration" not in plain
     r = reg["registration"]
