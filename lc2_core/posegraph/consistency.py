@@ -37,7 +37,7 @@ odometry path:
    false loops on a street grid agree more often than the uniform model says (a grid maps
    onto itself), so the bound is set low: in the default town four to six of forty random
    loops made fits of 0.04-0.15 false alarms, and an all-false stream was localized 270 m
-   off for 95 keyframes before the test; true loops, even one in ten, score below 1e-6;
+   off for 95 keyframes before the test; true loops, even one in ten, score below 0.001;
 7. the loop is *consistent* when it is an inlier of that fit, ``ambiguous`` when the
    window has no observable fit, two, or one that chance explains, ``inconsistent``
    otherwise.
