@@ -40,6 +40,7 @@ from lc2_core.posegraph import (
 )
 from lc2_core.posegraph.graph import keyframe_key
 from lc2_core.realdata import MISSING_REAL_DATA, real_data_dir
+from lc2_core.sim.route import block_laps
 
 __all__ = ["drive", "run"]
 
@@ -53,15 +54,7 @@ def drive(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, list[LoopCandi
                                           np.ndarray]:
     """Ground truth, odometry, loop candidates and their truth for an ``n``-keyframe drive."""
     rng = np.random.default_rng(seed)
-    corners = np.array([[0, 0], [250, 0], [250, 150], [0, 150]], dtype=float)
-    perim = np.r_[0, np.cumsum(np.linalg.norm(np.roll(corners, -1, 0) - corners, axis=1))]
-    s = np.arange(n, dtype=float) % perim[-1]
-    seg = np.searchsorted(perim, s, side="right") - 1
-    a, b = corners[seg], np.roll(corners, -1, 0)[seg]
-    frac = (s - perim[seg]) / (perim[seg + 1] - perim[seg])
-    xy = a + (b - a) * frac[:, None]
-    yaw = np.arctan2(*(b - a).T[::-1])
-    gt = np.stack([yaw_matrix(y, (p[0], p[1], 0.0)) for y, p in zip(yaw, xy, strict=True)])
+    gt = block_laps(n, 250.0, 150.0)
     rel = se3_inverse(gt[:-1]) @ gt[1:]
     odom = [gt[0]]
     for r in rel:

@@ -26,6 +26,7 @@ __all__ = [
     "Samples",
     "SessionPath",
     "base_path_from_trajectory",
+    "block_laps",
     "curvy_route",
     "loop_route",
     "sample_session",
@@ -132,6 +133,21 @@ def _boundary(cells: set[tuple[int, int]]) -> list[tuple[int, int]] | None:
             return None
         v = after
     return loop if len(loop) == len(nxt) else None
+
+
+def block_laps(n: int, width_m: float, height_m: float) -> np.ndarray:
+    """(n, 4, 4) poses 1 m apart driving laps counter-clockwise around a ``width_m`` x
+    ``height_m`` block from its corner (0, 0), each heading along its side: the plain drive
+    of the pose-graph tests and benches (no town, no rendering)."""
+    corners = np.array([[0, 0], [width_m, 0], [width_m, height_m], [0, height_m]],
+                       dtype=float)
+    perim = np.r_[0, np.cumsum(np.linalg.norm(np.roll(corners, -1, 0) - corners, axis=1))]
+    s = np.arange(n, dtype=float) % perim[-1]
+    seg = np.searchsorted(perim, s, side="right") - 1
+    a, b = corners[seg], np.roll(corners, -1, 0)[seg]
+    xy = a + (b - a) * ((s - perim[seg]) / (perim[seg + 1] - perim[seg]))[:, None]
+    yaw = np.arctan2(*(b - a).T[::-1])
+    return np.stack([yaw_matrix(y, (p[0], p[1], 0.0)) for y, p in zip(yaw, xy, strict=True)])
 
 
 def loop_route(town: Town, length_m: float, rng: np.random.Generator) -> BasePath:

@@ -18,6 +18,7 @@ from lc2_core.geometry import se3_inverse, yaw_matrix
 from lc2_core.io import atomic_open
 from lc2_core.posegraph import GraphStateError, LoopCandidate, OnlinePoseGraph
 from lc2_core.posegraph.online import STATE_FORMAT, LoopStatus
+from lc2_core.sim.route import block_laps
 
 #: Drive of the merge tests: laps of a 60 x 40 m block, a loop every 5th keyframe.
 CFG = PoseGraphConfig(online_min_span_m=30.0)
@@ -29,14 +30,7 @@ def _block_drive(n: int, seed: int = 0, false_every: int = 4
     candidates (2 m noise; every ``false_every``-th one 40-80 m off) of an ``n``-keyframe
     drive at 1 m spacing around a 60 x 40 m block."""
     rng = np.random.default_rng(seed)
-    corners = np.array([[0, 0], [60, 0], [60, 40], [0, 40]], dtype=float)
-    perim = np.r_[0, np.cumsum(np.linalg.norm(np.roll(corners, -1, 0) - corners, axis=1))]
-    s = np.arange(n, dtype=float) % perim[-1]
-    seg = np.searchsorted(perim, s, side="right") - 1
-    a, b = corners[seg], np.roll(corners, -1, 0)[seg]
-    xy = a + (b - a) * ((s - perim[seg]) / (perim[seg + 1] - perim[seg]))[:, None]
-    yaw = np.arctan2(*(b - a).T[::-1])
-    gt = np.stack([yaw_matrix(y, (p[0], p[1], 0.0)) for y, p in zip(yaw, xy, strict=True)])
+    gt = block_laps(n, 60.0, 40.0)
     rel = se3_inverse(gt[:-1]) @ gt[1:]
     odom = [gt[0]]
     for r in rel:
@@ -122,11 +116,11 @@ def test_merged_graph_round_trips_and_resumes(tmp_path):
     np.testing.assert_allclose(back.poses()[:, :3, 3], og.poses()[:, :3, 3], atol=0.05)
 
 
-def _bad_merge(tmp_path, merged: object, key: str = "merged"):
+def _edited_state(tmp_path, entry: object, key: str = "merged"):
     arrays = _generated_state(300, 100)
     path = tmp_path / "graph.npz"
     meta = json.loads(bytes(arrays["meta"]).decode())
-    meta[key] = merged(meta[key]) if callable(merged) else merged
+    meta[key] = entry(meta[key]) if callable(entry) else entry
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     with atomic_open(path, "wb") as fh:
         np.savez(fh, **arrays)
@@ -142,10 +136,10 @@ def _bad_merge(tmp_path, merged: object, key: str = "merged"):
 ])
 def test_a_corrupt_merge_entry_is_refused(tmp_path, merged, match):
     if match is None:
-        assert OnlinePoseGraph.load(_bad_merge(tmp_path, merged)).merged_keyframes == 200
+        assert OnlinePoseGraph.load(_edited_state(tmp_path, merged)).merged_keyframes == 200
         return
     with pytest.raises(GraphStateError, match=match):
-        OnlinePoseGraph.load(_bad_merge(tmp_path, merged))
+        OnlinePoseGraph.load(_edited_state(tmp_path, merged))
 
 
 @pytest.mark.parametrize(("schedule", "match"), [
@@ -156,7 +150,7 @@ def test_a_corrupt_merge_entry_is_refused(tmp_path, merged, match):
 ])
 def test_a_corrupt_schedule_entry_is_refused(tmp_path, schedule, match):
     with pytest.raises(GraphStateError, match=match):
-        OnlinePoseGraph.load(_bad_merge(tmp_path, schedule, key="schedule"))
+        OnlinePoseGraph.load(_edited_state(tmp_path, schedule, key="schedule"))
 
 
 def _generated_state(n: int, window: int, seed: int = 0) -> dict[str, np.ndarray]:

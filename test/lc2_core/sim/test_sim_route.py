@@ -7,7 +7,8 @@ import pytest
 
 from lc2_core.config import SimConfig
 from lc2_core.errors import SimError
-from lc2_core.sim.route import loop_route, sample_session, session_path
+from lc2_core.geometry import yaw_matrix
+from lc2_core.sim.route import block_laps, loop_route, sample_session, session_path
 from lc2_core.sim.town import CLASS_NAMES, build_town
 
 
@@ -74,3 +75,15 @@ def test_sampling(town) -> None:
     with pytest.raises(SimError, match="too short"):
         sample_session(path, spacing_m=400.0, rate_hz=0.0, image_spacing_m=5.0,
                        speed_mps=6.0, height=1.8, t0=0.0, rng=np.random.default_rng(0))
+
+
+def test_block_laps_drive_around_the_block() -> None:
+    """Known keyframes of laps around a 60 x 40 m block: the corners, heading along each
+    side, and the second lap starting where the first did (200 m on)."""
+    gt = block_laps(401, 60.0, 40.0)
+    assert gt.shape == (401, 4, 4)
+    for k, (x, y, yaw) in {0: (0, 0, 0), 30: (30, 0, 0), 60: (60, 0, 90), 100: (60, 40, 180),
+                           160: (0, 40, 270), 200: (0, 0, 0), 400: (0, 0, 0)}.items():
+        np.testing.assert_allclose(gt[k, :2, 3], (x, y), atol=1e-9, err_msg=str(k))
+        np.testing.assert_allclose(gt[k, :2, :2], yaw_matrix(np.radians(yaw))[:2, :2],
+                                   atol=1e-9, err_msg=str(k))
