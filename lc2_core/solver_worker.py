@@ -309,7 +309,8 @@ class InlineSolver:
         self._seq = 0
         self._out: deque[Reply] = deque()
         #: the start reply (request 0), as :attr:`SolverProcess.first`
-        self.first = _reply(self.stage, 0, "start", True, True, message=self.message)
+        self.first = _reply(self.stage, 0, "start", True, True, self._max_poses,
+                            message=self.message)
 
     def submit(self, req: Request) -> int:
         """Serve ``req`` now; returns its number (its reply waits in :meth:`replies`)."""
