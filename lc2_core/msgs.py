@@ -341,9 +341,7 @@ def path_cdr(stamp_ns: int, frame: str, stamps_ns: np.ndarray, poses: np.ndarray
     def layout(start: int) -> np.dtype:
         pad = -(start + 8 + len(name)) % 8
         return np.dtype([("sec", "<i4"), ("nsec", "<u4"), ("frame", f"V{len(name)}"),
-                         ("pad", f"V{pad}"), ("pose", "<f8", (7,))] if pad else
-                        [("sec", "<i4"), ("nsec", "<u4"), ("frame", f"V{len(name)}"),
-                         ("pose", "<f8", (7,))])
+                         *([("pad", f"V{pad}")] if pad else []), ("pose", "<f8", (7,))])
 
     sec, nsec = np.divmod(stamps, 10**9)
     fields = np.concatenate([poses[:, :3, 3], matrix_to_quaternion(poses[:, :3, :3])], axis=1)

@@ -320,7 +320,7 @@ class PoseGraphNode(Lc2Node):
         replies = self.solver.replies()
         last = max((i for i, r in enumerate(replies) if r.view is not None), default=-1)
         for i, reply in enumerate(replies):
-            self._take(reply, i == last or reply.kind not in ("odom", "view"))
+            self._take(reply, i == last or reply.kind != "view")
         if not self.solver.alive:
             self._tell_death()
 

@@ -106,6 +106,7 @@ from lc2_core.posegraph.graph import (
     studentized_d2,
 )
 from lc2_core.posegraph.state_file import (
+    SCHEDULE_FIELDS,
     check_state,
     read_state,
     saved_config,
@@ -1183,10 +1184,9 @@ class OnlinePoseGraph:
                 "stamp_tolerance_s": self.stamp_tolerance_s,
                 "odom_rot_sigma": self._rot_sigma,
                 # where the online schedule stands, so a resumed graph decides as this one
-                "schedule": {"recheck_cursor": self._recheck_cursor,
-                             "reject_streak": self._reject_streak,
-                             "solved_with": self._solved_with,
-                             "accepted_since": self._accepted_since},
+                "schedule": dict(zip(SCHEDULE_FIELDS, (
+                    self._recheck_cursor, self._reject_streak, self._solved_with,
+                    self._accepted_since), strict=True)),
                 "decisions": [r.decision.to_dict() for r in self._loops]}
         if self._prior is not None:
             p = self._prior
