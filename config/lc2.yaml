@@ -176,7 +176,7 @@
       qos_depth: 100  # History depth of replay publishers; 0 = keep all. [>= 0, <= 1000000]
       reliable: true  # Replay publishers and record subscriptions are reliable.
       clock_hz: 100.0  # Rate of /clock (bag time) while replaying with --clock. [> 0.0, <= 10000.0]
-      ack_timeout_s: 1.0  # Replay waits up to this long, seconds, for subscribers to acknowledge after every qos_depth messages on a topic. [>= 0.0]
+      ack_timeout_s: 1.0  # Replay waits up to this long, seconds, for subscribers to acknowledge after every qos_depth messages on a topic (at rate 0 only) and at the end. [>= 0.0]
       wait_subscribers_s: 0.0  # Before replaying, wait up to this long, seconds, for a subscriber on every topic; 0 = do not wait. [>= 0.0]
       discovery_period_s: 0.5  # Record: how often the graph is polled for the requested topics, seconds. [> 0.0]
       record_qos_depth: 0  # History depth of record subscriptions; 0 = keep all, so a burst is never overwritten before it is written. [>= 0, <= 1000000]

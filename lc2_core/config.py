@@ -455,7 +455,8 @@ class BagsConfig:
     clock_hz: float = _p(100.0, "Rate of /clock (bag time) while replaying with --clock.",
                          gt=0.0, le=10000.0)
     ack_timeout_s: float = _p(1.0, "Replay waits up to this long, seconds, for subscribers to "
-                              "acknowledge after every qos_depth messages on a topic.", ge=0.0)
+                              "acknowledge after every qos_depth messages on a topic (at rate "
+                              "0 only) and at the end.", ge=0.0)
     wait_subscribers_s: float = _p(0.0, "Before replaying, wait up to this long, seconds, for a "
                                    "subscriber on every topic; 0 = do not wait.", ge=0.0)
     discovery_period_s: float = _p(0.5, "Record: how often the graph is polled for the requested "

@@ -151,10 +151,14 @@ def cloud_to_points(msg: Any, extra: tuple[str, ...] = ("intensity", "ring")
     if missing:
         raise MessageError(f"PointCloud2 has no {'/'.join(missing)} field(s); fields: "
                            f"{', '.join(names) or 'none'}")
-    xyz = np.stack([arr[c].astype(np.float32) for c in "xyz"], axis=1)
-    keep = np.isfinite(xyz).all(axis=1)
-    extras = {k: np.asarray(arr[k])[keep] for k in extra if k in names}
-    return np.ascontiguousarray(xyz[keep]), extras
+    # per column, then one stack: a row-wise isfinite(...).all(axis=1) and a boolean copy of
+    # a cloud that is all finite cost ~1.4 ms of the ~1.9 ms of a 51k-point scan
+    cols = [arr[c].astype(np.float32) for c in "xyz"]
+    keep = np.isfinite(cols[0]) & np.isfinite(cols[1]) & np.isfinite(cols[2])
+    xyz = np.stack(cols, axis=1)
+    if keep.all():
+        return xyz, {k: np.array(arr[k]) for k in extra if k in names}
+    return xyz[keep], {k: np.asarray(arr[k])[keep] for k in extra if k in names}
 
 
 @dataclass(frozen=True)

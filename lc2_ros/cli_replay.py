@@ -106,7 +106,9 @@ def run(args: argparse.Namespace) -> int:
             node.destroy_node()
             context.try_shutdown()
     print(f"lc2 replay: published {result.total} messages on {len(result.published)} "
-          f"topic(s) in {result.wall_s:.2f} s" + (" (stopped early)" if stop.is_set() else ""))
+          f"topic(s) in {result.wall_s:.2f} s" + (" (stopped early)" if stop.is_set() else "")
+          + (f"; at most {result.behind_s * 1e3:.0f} ms behind the bag's timing"
+             if options.rate > 0 else ""))
     for topic, count in result.published.items():
         print(f"  {topic}: {count}")
     for topic, msgtype in result.skipped.items():

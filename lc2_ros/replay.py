@@ -8,9 +8,15 @@ paced at ``rate`` times the recorded speed (``rate = 0``: as fast as the subscri
 acknowledge). ``/clock`` (rosgraph_msgs/Clock) can carry the bag time for nodes with
 ``use_sim_time``.
 
-Publishers are reliable by default with a bounded history; after every ``qos_depth``
-messages on a topic the replay waits (up to ``ack_timeout_s``) for its subscribers to
-acknowledge, so a fast replay does not overrun the history and lose messages. Durability
+Publishers are reliable by default with a bounded history. As fast as possible
+(``rate = 0``), the replay waits (up to ``ack_timeout_s``) for its subscribers to
+acknowledge after every ``qos_depth`` messages on a topic, so it does not overrun the
+history and lose messages. A paced replay does not wait: Fast DDS acknowledges on its
+heartbeat (every 3 s by default), so each wait stalled a real-time replay by 0.8-2.6 s and
+the nodes then received 10-25 messages at once (``make demo``, 2026-12-20), which is not how
+a sensor publishes. The pacing itself bounds what is unacknowledged: a history of
+``qos_depth`` messages holds 10 s of a 10 Hz topic. The last messages are always waited for
+before the publishers close. Durability
 follows the recording: topics recorded as transient-local (``/tf_static``) are replayed so.
 Topics whose message type is not installed for rclpy are skipped with one warning.
 """
@@ -62,7 +68,8 @@ class ReplayOptions:
         clock_hz: rate of ``/clock`` in bag time.
         qos_depth: publisher history depth; 0 = keep all.
         reliable: reliable publishers (a best-effort subscriber still matches).
-        ack_timeout_s: longest wait for acknowledgements after every ``qos_depth`` messages.
+        ack_timeout_s: longest wait for acknowledgements after every ``qos_depth`` messages
+            (``rate = 0`` only) and before the publishers close.
         wait_subscribers_s: before the first message, wait up to this long until every
             publisher has a subscriber (``min_subscribers[topic]`` of them where given:
             with several subscribers, the first match alone let the others miss the first
@@ -105,6 +112,9 @@ class ReplayResult:
         first_ns: log time of the first replayed message (0 when none).
         last_ns: log time of the last replayed message (0 when none).
         wall_s: wall time from the first to the last message.
+        ack_waits: waits for acknowledgements during the replay (``rate = 0`` only).
+        behind_s: the furthest a paced replay fell behind the bag's timing, seconds (0
+            for ``rate = 0``): a stall of the replay shows here, not as the nodes' latency.
     """
 
     published: dict[str, int] = field(default_factory=dict)
@@ -112,6 +122,8 @@ class ReplayResult:
     first_ns: int = 0
     last_ns: int = 0
     wall_s: float = 0.0
+    ack_waits: int = 0
+    behind_s: float = 0.0
 
     @property
     def total(self) -> int:
@@ -280,6 +292,7 @@ def _run(bag: Bag, publishers: Mapping[str, Any], clock_pub: Any, opts: ReplayOp
                 result.first_ns = stamp
             if opts.rate > 0:
                 target = wall0 + (stamp - bag0) / 1e9 / opts.rate
+                result.behind_s = max(result.behind_s, time.perf_counter() - target)
                 while (now := time.perf_counter()) < target:
                     wake = target
                     if clock_pub is not None:
@@ -296,11 +309,12 @@ def _run(bag: Bag, publishers: Mapping[str, Any], clock_pub: Any, opts: ReplayOp
             pub.publish(bytes(data))
             counts[topic] += 1
             result.last_ns = stamp
-            if opts.reliable and opts.qos_depth > 0:
+            if opts.reliable and opts.qos_depth > 0 and opts.rate <= 0:
                 since_ack[topic] += 1
                 if since_ack[topic] >= opts.qos_depth:
                     pub.wait_for_all_acked(ack_timeout)
                     since_ack[topic] = 0
+                    result.ack_waits += 1
             if bar is not None:
                 done = (stamp - start) / 1e9
                 bar.update(done - shown)

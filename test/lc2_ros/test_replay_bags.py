@@ -275,3 +275,40 @@ def test_replay_clock_drives_a_use_sim_time_node(real_data, rclpy_context):
     with Bag(path) as bag:
         assert result.first_ns >= bag.start_ns + 30_000_000_000
     assert result.last_ns - 50_000_000 <= now <= result.last_ns  # the node runs on bag time
+
+
+def _string_bag(out: Path, n: int, period_ns: int) -> list[bytes]:
+    """An mcap bag of ``n`` std_msgs/String on /chatter, ``period_ns`` apart."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    string = ts.types["std_msgs/msg/String"]
+    writer = Writer(out, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    conn = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
+    sent = []
+    for i in range(n):
+        data = bytes(ts.serialize_cdr(string(data=f"m{i}"), "std_msgs/msg/String"))
+        writer.write(conn, 1_000_000_000 + i * period_ns, data)
+        sent.append(data)
+    writer.close()
+    return sent
+
+
+def test_a_paced_replay_never_stops_for_acknowledgements(tmp_path, rclpy_context):
+    """At rate 0 the replay waits for acknowledgements after every qos_depth messages; paced,
+    it never does (each wait stalled a real-time replay by up to Fast DDS's 3 s heartbeat),
+    and every message still arrives, in order."""
+    sent = _string_bag(tmp_path / "bag", n=24, period_ns=20_000_000)
+    for rate, waits in ((0.0, 24 // 4), (1.0, 0)):
+        sub = Collector(rclpy_context, {"/chatter": "std_msgs/msg/String"})
+        try:
+            result = _replay(rclpy_context, tmp_path / "bag", rate=rate, qos_depth=4,
+                             ack_timeout_s=5.0)
+            got = sub.wait_for({"/chatter": len(sent)})["/chatter"]
+        finally:
+            sub.close()
+        assert got == sent
+        assert result.ack_waits == waits
+        assert result.behind_s >= 0.0 and (rate > 0.0 or result.behind_s == 0.0)
