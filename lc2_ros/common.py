@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import faulthandler
+import gc
 import io
 import sys
 import threading
@@ -52,7 +53,7 @@ from lc2_ros.middleware import use_shipped_profile
 from lc2_ros.params import config_keys, declare_config
 
 __all__ = ["InputDropped", "Lc2Node", "float_image", "lifecycle_flags", "odom_qos", "points_qos",
-           "reliable_qos", "run_node", "stream_qos"]
+           "reliable_qos", "run_node", "settle_heap", "stream_qos"]
 
 
 def stream_qos(nodes: NodesConfig) -> QoSProfile:
@@ -305,6 +306,18 @@ class Lc2Node(Node):
         """Release resources before the node is destroyed (override to save state)."""
 
 
+def settle_heap() -> None:
+    """Move every object alive after start-up (torch, GTSAM, the model, the database) out of
+    the cyclic garbage collector's sight, once the nodes are built.
+
+    Without it a full collection walks them all: one took 179 ms in the middle of the demo's
+    replay, with every node of the process stopped. What is allocated later is collected
+    as before.
+    """
+    gc.collect()
+    gc.freeze()
+
+
 def run_node(node_class: type[Lc2Node], args: Sequence[str] | None = None) -> int:
     """Jazzy-style main: init, build the node, spin until Ctrl-C / SIGTERM, clean up.
 
@@ -334,6 +347,7 @@ def run_node(node_class: type[Lc2Node], args: Sequence[str] | None = None) -> in
                 bring_up(node)
         else:
             node = node_class()
+        settle_heap()
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -276,6 +276,8 @@ def run_in_process(params_file: str | Path | None = None, remaps: Sequence[str] 
     from rclpy.logging import get_logger
     from rclpy.signals import SignalHandlerOptions
 
+    from lc2_ros.common import settle_heap
+
     if executor not in EXECUTORS:
         raise ConfigError(f"executor {executor!r} is not one of {', '.join(EXECUTORS)}")
     args = ros_arguments(params_file, remaps, extra)
@@ -292,6 +294,7 @@ def run_in_process(params_file: str | Path | None = None, remaps: Sequence[str] 
     with stop_on_signals() as stop:
         try:
             nodes = create_nodes(context, managed=managed, activate=activate)
+            settle_heap()
             spinner = NodeSpinner(nodes, context, executor, threads)
             logger.info(f"running {', '.join(n.get_name() for n in nodes)} in one process "
                         f"(executor {executor})")
