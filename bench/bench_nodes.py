@@ -14,11 +14,15 @@ Reported:
 
 * ``latency_10hz``: per node, p50 / p95 of its callbacks' processing time (diagnostics'
   ``latency_ms``) at 10 Hz;
-* ``e2e_10hz``: per query, from publishing its scan to (a) the pose graph having integrated
-  its loop and published ``lc2/global_pose`` (``loop_ms``), and (b) the first
-  ``lc2/odom_corrected`` after that (``corrected_odom_ms``; includes waiting for the next
-  odometry message, up to one period), and per odometry message, from publishing it to
-  its ``lc2/odom_corrected`` (``odom_to_corrected_ms``, the demo's odom -> corrected);
+* ``e2e_10hz``: per query, from publishing its scan to its ``lc2/loop_candidates``
+  received (``scan_to_candidates_ms``, the demo's scan -> candidates); the pose-graph
+  node's own time from receiving a candidate table to its loops decided and in the graph
+  (``integrate_ms``, its diagnostics series: through the worker process); and per
+  odometry message, from publishing it to its ``lc2/odom_corrected`` received
+  (``odom_to_corrected_ms``, the demo's odom -> corrected). ``e2e_10hz_runs`` repeats the
+  10 Hz drive ``repeats`` times with the default set-up (``e2e_10hz`` is the first). The
+  loop markers (``lc2/loops``) are not timed: they follow on the path timer
+  (``nodes.path_period_s``), as a display does not need them sooner;
 * ``sustained``: for each tried scan rate, whether every scan was received and every query
   went through the whole pipeline; ``max_sustained_hz`` is the highest rate that did;
 * ``executors``: ``latency_10hz`` and ``e2e_10hz`` of the other set-ups (``single``: one
@@ -125,7 +129,6 @@ class _Rig:
         from rclpy.context import Context
         from rclpy.node import Node
         from sensor_msgs.msg import Image, PointCloud2
-        from visualization_msgs.msg import MarkerArray
 
         from lc2_ros.launcher import NodeSpinner, create_nodes, ros_arguments
         from lc2_ros.middleware import use_shipped_profile
@@ -153,15 +156,13 @@ class _Rig:
             if self.nodes else None
         self.probe_spinner = NodeSpinner([self.probe], self.ctx, "single")
         self.lock = threading.Lock()
-        self.loops: dict[int, float] = {}
         self.corrected: list[tuple[float, int]] = []
         self.odom_sent: dict[int, float] = {}
-        self.candidates: list[int] = []
+        self.candidates: dict[int, float] = {}  # stamp -> reception (perf_counter)
         qos = 200
-        self.probe.create_subscription(MarkerArray, "lc2/loops", self._on_loops, qos)
         self.probe.create_subscription(Odometry, "lc2/odom_corrected", self._on_odom, qos)
-        self.probe.create_subscription(PointCloud2, "lc2/loop_candidates",
-                                       lambda m: self.candidates.append(m.header.stamp.sec), qos)
+        self.probe.create_subscription(PointCloud2, "lc2/loop_candidates", self._on_candidates,
+                                       qos)
         self.probe.create_subscription(Image, "lc2/range_image", lambda m: None, qos)
         self.pub_pc = self.probe.create_publisher(PointCloud2, "points", qos)
         self.pub_od = self.probe.create_publisher(Odometry, "odom", qos)
@@ -193,14 +194,23 @@ class _Rig:
                           if k.startswith("drop.") and v.isdigit()}}
         return out
 
-    def _on_loops(self, msg: Any) -> None:
-        now = time.perf_counter()
-        if msg.markers:
-            from lc2_core.msgs import stamp_to_ns
+    def _on_candidates(self, msg: Any) -> None:
+        from lc2_core.msgs import stamp_to_ns
 
-            stamp = max(stamp_to_ns(m.header.stamp) for m in msg.markers)
-            with self.lock:
-                self.loops.setdefault(stamp, now)
+        now = time.perf_counter()
+        with self.lock:
+            self.candidates.setdefault(stamp_to_ns(msg.header.stamp), now)
+
+    def integrate_ms(self) -> dict[str, Any]:
+        """The pose-graph node's ``integrate`` series (since the last reset)."""
+        if self.nodes:
+            return dict(self.nodes["pose_graph_node"].diag.snapshot()["series"].get(
+                "integrate", {"n": 0}))
+        time.sleep(1.5)  # one more diagnostics period
+        values = next((v for k, v in self.watcher.latest.items()
+                       if k.endswith("pose_graph_node")), {})
+        return {k: float(values[f"integrate_ms.{k}"]) for k in ("p50", "p95", "max")
+                if f"integrate_ms.{k}" in values}
 
     def _on_odom(self, msg: Any) -> None:
         from lc2_core.msgs import stamp_to_ns
@@ -250,8 +260,8 @@ def _reset_stats(rig: _Rig) -> None:
 
 
 def run(rates: tuple[float, ...] = (10.0, 20.0, 40.0, 80.0), seconds: float = 8.0,
-        speed: float = 10.0, compare: tuple[str, ...] = ("single", "multi", "processes")
-        ) -> dict[str, Any]:
+        speed: float = 10.0, compare: tuple[str, ...] = ("single", "multi", "processes"),
+        repeats: int = 5) -> dict[str, Any]:
     """Latency at 10 Hz and the highest sustained scan rate with the launcher's default
     executor set-up, plus the 10 Hz latencies of the ``compare`` set-ups (see the module
     docstring)."""
@@ -261,18 +271,19 @@ def run(rates: tuple[float, ...] = (10.0, 20.0, 40.0, 80.0), seconds: float = 8.
     with tempfile.TemporaryDirectory() as tmp:
         params = _setup(Path(tmp), world)
         results = {"executor": EXECUTORS[0],
-                   **_run_rig(params, world, EXECUTORS[0], rates, seconds, speed)}
+                   **_run_rig(params, world, EXECUTORS[0], rates, seconds, speed, repeats)}
         results["executors"] = {
             name: {k: v for k, v in _run_rig(params, world, name, (10.0,), seconds,
-                                                speed).items()
+                                                speed, 1).items()
                    if k in ("latency_10hz", "e2e_10hz")}
             for name in compare}
     return results
 
 
 def _run_rig(params: Path, world: np.ndarray, executor: str, rates: tuple[float, ...],
-             seconds: float, speed: float) -> dict[str, Any]:
-    """One rig (the four nodes on ``executor``) driven at each of ``rates``."""
+             seconds: float, speed: float, repeats: int) -> dict[str, Any]:
+    """One rig (the four nodes on ``executor``) driven at each of ``rates``, 10 Hz
+    ``repeats`` times."""
     results: dict[str, Any] = {}
     t_setup = time.perf_counter()
     rig = _Rig(params, executor)
@@ -284,7 +295,8 @@ def _run_rig(params: Path, world: np.ndarray, executor: str, rates: tuple[float,
     try:
         sustained = {}
         t0 = 10_000 * S
-        for rate in rates:
+        runs = []
+        for rate in [r for r in rates for _ in range(repeats if r == 10.0 else 1)]:
             n = int(rate * seconds)
             step = speed / rate  # the same speed at every rate: queries at speed / 5 m
             drive = [yaw_matrix(0.0, (5.0 + i * step, 1.0, 1.8)) for i in range(n)]
@@ -306,9 +318,13 @@ def _run_rig(params: Path, world: np.ndarray, executor: str, rates: tuple[float,
                                     "drops": {k: v for k, v in drops.items() if v},
                                     "ok": bool(got == n and through == queries)}
             if rate == 10.0:
-                results["latency_10hz"] = {k: v["latency_ms"] for k, v in after.items()}
-                results["e2e_10hz"] = _e2e(rig, sent)
+                runs.append(_e2e(rig, sent))
+                if len(runs) == 1:
+                    results["latency_10hz"] = {k: v["latency_ms"] for k, v in after.items()}
+                    results["e2e_10hz"] = runs[0]
             t0 += int((n + 100) * S)
+        if len(runs) > 1:
+            results["e2e_10hz_runs"] = runs
         results["sustained"] = sustained
         ok = [float(r) for r, v in sustained.items() if v["ok"]]
         results["max_sustained_hz"] = max(ok) if ok else 0.0
@@ -318,29 +334,22 @@ def _run_rig(params: Path, world: np.ndarray, executor: str, rates: tuple[float,
 
 
 def _e2e(rig: _Rig, sent: dict[int, float]) -> dict[str, Any]:
-    """Scan publish -> loop integrated, and -> the next corrected odometry."""
-    loop_ms, odom_ms = [], []
+    """Scan publish -> its candidates received; the node's candidates -> integrated; odometry
+    publish -> its corrected odometry received."""
     with rig.lock:
-        loops = dict(rig.loops)
+        candidates = dict(rig.candidates)
         corrected = list(rig.corrected)
-    for stamp, t_loop in loops.items():
-        if stamp not in sent:
-            continue
-        loop_ms.append((t_loop - sent[stamp]) * 1e3)
-        after = [t for t, _ in corrected if t >= t_loop]
-        if after:
-            odom_ms.append((min(after) - sent[stamp]) * 1e3)
 
     def stats(v: list[float]) -> dict[str, float]:
         a = np.asarray(v)
         return ({"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)),
-                 "n": int(a.size)} if a.size else {"n": 0})
+                 "max": float(a.max()), "n": int(a.size)} if a.size else {"n": 0})
 
-    # every odometry message: published -> its lc2/odom_corrected received (the demo's
-    # odom -> corrected)
-    got = {}
+    got: dict[int, float] = {}
     for t, stamp in corrected:
         got.setdefault(stamp, t)
     per_odom = [(got[s] - rig.odom_sent[s]) * 1e3 for s in sent if s in got and s in rig.odom_sent]
-    return {"loop_ms": stats(loop_ms), "corrected_odom_ms": stats(odom_ms),
+    return {"scan_to_candidates_ms": stats([(candidates[s] - t) * 1e3 for s, t in sent.items()
+                                            if s in candidates]),
+            "integrate_ms": rig.integrate_ms(),
             "odom_to_corrected_ms": stats(per_odom)}

@@ -11,6 +11,9 @@ publishes one ``diagnostic_msgs/DiagnosticStatus`` (name ``lc2/<node>``) per per
 * ``drop.<reason>``: drops by reason since start;
 * ``latency_ms.p50`` / ``latency_ms.p95`` / ``latency_ms.max``: processing time of the last
   200 core calls;
+* ``<series>_ms.p50`` ... of a stage beyond one callback (:meth:`~NodeDiagnostics.record`;
+  the pose-graph node's ``integrate_ms``: a candidate table received -> its loops decided
+  and in the graph, through the worker process);
 * ``last_error``: the text of the last problem.
 
 The level is OK, or WARN when drops happened in the last period. (A node that cannot start
@@ -30,7 +33,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter, OrderedDict, deque
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
@@ -80,6 +83,15 @@ class Throttle:
         return self._suppressed.pop(kind, 0)
 
 
+def _stats(values: Iterable[float]) -> dict[str, float | int]:
+    """p50 / p95 / max / n of durations in ms (``{"n": 0}`` when there are none)."""
+    a = np.asarray(list(values), dtype=np.float64)
+    if not a.size:
+        return {"n": 0}
+    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)),
+            "max": float(a.max()), "n": int(a.size)}
+
+
 class NodeDiagnostics:
     """Counters, latency and last error of one node, published on ``/diagnostics``.
 
@@ -102,6 +114,7 @@ class NodeDiagnostics:
         self._values: dict[str, str] = {}
         self._prev_drops = 0
         self._latency: deque[float] = deque(maxlen=200)
+        self._series: dict[str, deque[float]] = {}
         self._last_error = ""
         self._last_t = time.monotonic()
         self._throttle = Throttle(throttle_s)
@@ -159,24 +172,31 @@ class NodeDiagnostics:
             with self._lock:
                 self._latency.append((time.perf_counter() - t0) * 1e3)
 
+    def record(self, series: str, ms: float) -> None:
+        """One duration of a named stage beyond the callbacks (e.g. ``integrate``: a loop
+        candidate table received -> its loops in the graph), reported as ``<series>_ms.p50``,
+        ``.p95`` and ``.max`` over its last 200 values."""
+        with self._lock:
+            self._series.setdefault(series, deque(maxlen=200)).append(float(ms))
+
     def reset_latency(self) -> None:
         """Start a new latency window (benchmarks measure one phase at a time)."""
         with self._lock:
             self._latency.clear()
+            for values in self._series.values():
+                values.clear()
 
     def snapshot(self) -> dict[str, Any]:
         """Current counters: ``inputs``, ``outputs``, ``drops``, ``events`` (dicts), latency,
-        last error."""
+        the named series (:meth:`record`; ``series``: name -> the same statistics), last
+        error."""
         with self._lock:
-            lat = np.asarray(self._latency, dtype=np.float64)
             return {
                 "inputs": dict(self._inputs), "outputs": dict(self._outputs),
                 "drops": dict(self._drops), "events": dict(self._events),
                 "last_error": self._last_error,
-                "latency_ms": ({"p50": float(np.percentile(lat, 50)),
-                                "p95": float(np.percentile(lat, 95)),
-                                "max": float(lat.max()), "n": int(lat.size)}
-                               if lat.size else {"n": 0}),
+                "latency_ms": _stats(self._latency),
+                "series": {k: _stats(v) for k, v in sorted(self._series.items()) if v},
             }
 
     def status(self) -> DiagnosticStatus:
@@ -202,9 +222,10 @@ class NodeDiagnostics:
         values += [(f"event.{key}", str(n)) for key, n in sorted(snap["events"].items())]
         with self._lock:
             values += sorted(self._values.items())
-        lat = snap["latency_ms"]
-        if lat["n"]:
-            values += [(f"latency_ms.{k}", f"{lat[k]:.2f}") for k in ("p50", "p95", "max")]
+        for prefix, lat in (("latency_ms", snap["latency_ms"]),
+                            *((f"{k}_ms", v) for k, v in snap["series"].items())):
+            if lat["n"]:
+                values += [(f"{prefix}.{k}", f"{lat[k]:.2f}") for k in ("p50", "p95", "max")]
         values.append(("last_error", snap["last_error"]))
         if new_drops:
             level, message = DiagnosticStatus.WARN, f"{new_drops} input(s) dropped"

@@ -196,6 +196,7 @@ class PoseGraphNode(Lc2Node):
         self._closing = False
         self._death_told = False
         self._waiters: dict[int, tuple[float, Any]] = {}  # seq -> (deadline, future)
+        self._integrating: dict[int, float] = {}  # candidates seq -> reception (perf_counter)
         self._view_asked = False
         self._path_dirty = False
         self._loops_dirty = False  # loops were added since the last lc2/loops
@@ -335,6 +336,7 @@ class PoseGraphNode(Lc2Node):
         for _, future in self._waiters.values():
             future.set_result(SolverError(why))
         self._waiters.clear()
+        self._integrating.clear()
 
     async def _call(self, req: Request) -> Reply:
         """``req`` through the core, in order after the queued inputs; waits (not blocking
@@ -383,6 +385,9 @@ class PoseGraphNode(Lc2Node):
         """Publish what one reply of the core says (in the order the inputs came);
         ``views``: its path and loop markers too (else a later reply's follow)."""
         waiter = self._waiters.pop(reply.seq, None)
+        received = self._integrating.pop(reply.seq, None)
+        if received is not None and reply.kind == "candidates" and reply.error is None:
+            self.diag.record("integrate", (time.perf_counter() - received) * 1e3)
         if reply.kind == "cancelled":
             if waiter is not None:
                 waiter[1].set_result(SolverError("the request was withdrawn"))
@@ -528,8 +533,12 @@ class PoseGraphNode(Lc2Node):
         self.diag.published("/tf")
 
     def _on_candidates(self, msg: PointCloud2) -> None:
+        received = time.perf_counter()
         cands = candidates_from_table(msg)
-        self._submit(Request("candidates", stamp_to_ns(msg.header.stamp), candidates=cands))
+        seq = self._submit(Request("candidates", stamp_to_ns(msg.header.stamp),
+                                   candidates=cands))
+        if seq is not None:
+            self._integrating[seq] = received
         self._drain()
 
     # ------------------------------------------------------------------ localization API

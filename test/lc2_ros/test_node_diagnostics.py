@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import pytest
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import PointCloud2
@@ -90,6 +91,19 @@ def test_status_carries_rates_drops_latency_and_level(ros: Any) -> None:
                                       for st in a.status
                                       if st.hardware_id == node.get_fully_qualified_name()),
                           timeout=5.0)
+
+
+def test_a_recorded_series_reports_its_last_200_values(ros: Any) -> None:
+    node = ros.add(RangeImageNode(context=ros.context, namespace=ros.ns))
+    assert "integrate" not in node.diag.snapshot()["series"]
+    for ms in range(1, 251):  # 1 .. 250 ms: the last 200 are 51 .. 250
+        node.diag.record("integrate", float(ms))
+    assert node.diag.snapshot()["series"]["integrate"] == pytest.approx(
+        {"p50": 150.5, "p95": 240.05, "max": 250.0, "n": 200})
+    values = {kv.key: kv.value for kv in node.diag.status().values}
+    assert (values["integrate_ms.p50"], values["integrate_ms.max"]) == ("150.50", "250.00")
+    node.diag.reset_latency()
+    assert "integrate" not in node.diag.snapshot()["series"]
 
 
 def test_use_sim_time_follows_a_replayed_clock(ros: Any) -> None:

@@ -143,6 +143,10 @@ def test_loops_correct_the_drift(ros: Any) -> None:
         np.testing.assert_allclose(transform_to_matrix(dated.transform),
                                    transform_to_matrix(plain.transform), atol=1e-12)
     assert node.diag.snapshot()["events"].get("odom_frame_mismatch", 0) == 0
+    # every candidate table's integration was timed (received -> its loops in the graph)
+    integrate = node.diag.snapshot()["series"]["integrate"]
+    assert integrate["n"] == node.diag.snapshot()["inputs"]["lc2/loop_candidates"]
+    assert 0.0 < integrate["p50"] <= integrate["max"]
     assert ros.spin_until(lambda: len(paths[-1].poses) == len(node.stage.graph), 5.0)
     status = {tuple(round(v, 2) for v in (m.color.r, m.color.g)) for m in markers[-1].markers}
     assert (0.1, 0.9) in status  # accepted loops are green
