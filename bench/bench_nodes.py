@@ -29,12 +29,17 @@ Reported:
   single-threaded executor; ``multi``: rclpy's multi-threaded executor; ``processes``:
   ``lc2 launch --processes``, per-node latency from ``/diagnostics``), same drive.
 
-The probe (publisher and collector) spins on an executor of its own in the same process.
+The drive is published from a process of its own (:func:`_publisher_main`), as a LiDAR
+driver and odometry are: published from the nodes' process, the clouds built as rclpy
+messages competed with the nodes for the GIL. The collector (a probe node) spins on an
+executor of its own in the bench process. Times are ``time.monotonic`` (CLOCK_MONOTONIC,
+one clock for both processes).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
 import os
 import signal
 import subprocess
@@ -119,11 +124,77 @@ def _setup(root: Path, world: np.ndarray) -> Path:
     return params
 
 
+def _publisher_main(conn: Any, world_path: str, ns: str) -> None:
+    """The drive's publisher process: ``points`` and ``odom`` (in namespace ``ns``) on
+    request over ``conn``.
+
+    Requests: ``("ready", wait_s)`` answers True once the range-image node subscribes to
+    both and the pose-graph node to ``odom``; ``("drive", poses, rate_hz, t0_ns)`` renders
+    the scans first, then publishes them paced and answers ``(sent, odom_sent)``: stamp ->
+    ``time.monotonic()`` of each publish; ``("stop",)`` ends it.
+    """
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.context import Context
+    from rclpy.node import Node
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import PointCloud2
+
+    from lc2_ros.conversions import array_to_cloud, make_header, matrix_to_odometry
+    from lc2_ros.middleware import use_shipped_profile
+
+    use_shipped_profile()
+    world = np.load(world_path)
+    ctx = Context()
+    rclpy.init(args=["bench_publisher", *(["--ros-args", "-r", f"__ns:={ns}"] if ns else [])],
+               context=ctx)
+    node = Node("bench_publisher", context=ctx)
+    pub_pc = node.create_publisher(PointCloud2, "points", 200)
+    pub_od = node.create_publisher(Odometry, "odom", 200)
+    try:
+        while True:
+            req = conn.recv()
+            if req[0] == "ready":
+                end = time.monotonic() + req[1]
+                while time.monotonic() < end and (pub_pc.get_subscription_count() < 1
+                                                  or pub_od.get_subscription_count() < 2):
+                    time.sleep(0.05)
+                conn.send(pub_pc.get_subscription_count() >= 1
+                          and pub_od.get_subscription_count() >= 2)
+            elif req[0] == "drive":
+                _, poses, rate_hz, t0_ns = req
+                period = 1.0 / rate_hz
+                stamps = [t0_ns + int(i * period * S) for i in range(len(poses))]
+                # serialized before the clock starts: the drive's timing is the publishing's
+                clouds = [serialize_message(array_to_cloud(scan, make_header(t, "os_lidar")))
+                          for scan, t in zip(_scans(world, poses), stamps, strict=True)]
+                odoms = [serialize_message(matrix_to_odometry(p, make_header(t, "odom"),
+                                                              "base_link"))
+                         for p, t in zip(poses, stamps, strict=True)]
+                sent, odom_sent = {}, {}
+                start = time.monotonic()
+                for i, (stamp, cloud, odom) in enumerate(zip(stamps, clouds, odoms,
+                                                             strict=True)):
+                    delay = start + i * period - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                    sent[stamp] = time.monotonic()
+                    pub_pc.publish(cloud)
+                    odom_sent[stamp] = time.monotonic()
+                    pub_od.publish(odom)
+                conn.send((sent, odom_sent))
+            else:
+                return
+    finally:
+        node.destroy_node()
+        ctx.try_shutdown()
+
+
 class _Rig:
     """The four nodes (in this process on ``executor``'s set-up, or ``processes``: launched
     by ``lc2 launch --processes``) plus a probe node that feeds and times them."""
 
-    def __init__(self, params: Path, executor: str) -> None:
+    def __init__(self, params: Path, executor: str, world_path: Path) -> None:
         import rclpy
         from nav_msgs.msg import Odometry
         from rclpy.context import Context
@@ -138,6 +209,7 @@ class _Rig:
         self.ctx = Context()
         self.proc: subprocess.Popen[bytes] | None = None
         self.nodes: dict[str, Any] = {}
+        ns = ""
         if executor == "processes":  # `lc2 launch --processes`: the nodes in four processes
             ns = f"/lc2bench_{os.getpid()}"
             rclpy.init(args=["bench", "--ros-args", "-r", f"__ns:={ns}"], context=self.ctx)
@@ -158,21 +230,26 @@ class _Rig:
         self.lock = threading.Lock()
         self.corrected: list[tuple[float, int]] = []
         self.odom_sent: dict[int, float] = {}
+        ctx = multiprocessing.get_context("spawn")
+        self.pipe, child = ctx.Pipe()
+        self.publisher = ctx.Process(target=_publisher_main, args=(child, str(world_path), ns),
+                                     daemon=True)
+        self.publisher.start()
         self.candidates: dict[int, float] = {}  # stamp -> reception (perf_counter)
         qos = 200
         self.probe.create_subscription(Odometry, "lc2/odom_corrected", self._on_odom, qos)
         self.probe.create_subscription(PointCloud2, "lc2/loop_candidates", self._on_candidates,
                                        qos)
         self.probe.create_subscription(Image, "lc2/range_image", lambda m: None, qos)
-        self.pub_pc = self.probe.create_publisher(PointCloud2, "points", qos)
-        self.pub_od = self.probe.create_publisher(Odometry, "odom", qos)
         if self.spinner is not None:
             self.spinner.start()
         self.probe_spinner.start()
-        end = time.monotonic() + (90 if self.proc else 10)
-        while time.monotonic() < end and (self.pub_pc.get_subscription_count() < 1
-                                          or self.pub_od.get_subscription_count() < 2
-                                          or len(self.watcher.latest) < 4):
+        wait_s = 90 if self.proc else 20
+        self.pipe.send(("ready", wait_s))  # the publisher's subscribers matched
+        if not self.pipe.poll(wait_s + 30) or not self.pipe.recv():
+            raise RuntimeError("the bench publisher found no nodes to publish to")
+        end = time.monotonic() + wait_s
+        while time.monotonic() < end and len(self.watcher.latest) < 4:
             time.sleep(0.05)
 
     def stats(self) -> dict[str, dict[str, Any]]:
@@ -197,7 +274,7 @@ class _Rig:
     def _on_candidates(self, msg: Any) -> None:
         from lc2_core.msgs import stamp_to_ns
 
-        now = time.perf_counter()
+        now = time.monotonic()
         with self.lock:
             self.candidates.setdefault(stamp_to_ns(msg.header.stamp), now)
 
@@ -216,29 +293,20 @@ class _Rig:
         from lc2_core.msgs import stamp_to_ns
 
         with self.lock:
-            self.corrected.append((time.perf_counter(), stamp_to_ns(msg.header.stamp)))
+            self.corrected.append((time.monotonic(), stamp_to_ns(msg.header.stamp)))
 
-    def drive(self, scans: list[np.ndarray], poses: list[np.ndarray], rate_hz: float,
-              t0_ns: int) -> dict[int, float]:
-        """Publish scans + odometry at ``rate_hz``; returns publish time per stamp."""
-        from lc2_ros.conversions import array_to_cloud, make_header, matrix_to_odometry
-
-        sent: dict[int, float] = {}
-        period = 1.0 / rate_hz
-        start = time.perf_counter()
-        for i, (scan, pose) in enumerate(zip(scans, poses, strict=True)):
-            while time.perf_counter() < start + i * period:
-                time.sleep(0.0005)
-            stamp = t0_ns + int(i * period * S)
-            cloud = array_to_cloud(scan, make_header(stamp, "os_lidar"))
-            sent[stamp] = time.perf_counter()
-            self.pub_pc.publish(cloud)
-            self.odom_sent[stamp] = time.perf_counter()
-            self.pub_od.publish(matrix_to_odometry(pose, make_header(stamp, "odom"),
-                                                   "base_link"))
-        return sent
+    def drive(self, poses: list[np.ndarray], rate_hz: float, t0_ns: int) -> dict[int, float]:
+        """Scans + odometry along ``poses`` at ``rate_hz``, from the publisher process;
+        returns the publish time of each stamp's scan (its odometry's: ``odom_sent``)."""
+        self.pipe.send(("drive", [np.asarray(p) for p in poses], rate_hz, t0_ns))
+        sent, odom_sent = self.pipe.recv()
+        self.odom_sent.update(odom_sent)
+        return dict(sent)
 
     def close(self) -> None:
+        if self.publisher.is_alive():
+            self.pipe.send(("stop",))
+            self.publisher.join(15)
         if self.spinner is not None:
             self.spinner.shutdown()
         self.probe_spinner.shutdown()
@@ -270,23 +338,25 @@ def run(rates: tuple[float, ...] = (10.0, 20.0, 40.0, 80.0), seconds: float = 8.
     world = street_points(400.0, ground_points=150000)
     with tempfile.TemporaryDirectory() as tmp:
         params = _setup(Path(tmp), world)
+        world_path = Path(tmp) / "world.npy"
+        np.save(world_path, world)
         results = {"executor": EXECUTORS[0],
-                   **_run_rig(params, world, EXECUTORS[0], rates, seconds, speed, repeats)}
+                   **_run_rig(params, world_path, EXECUTORS[0], rates, seconds, speed, repeats)}
         results["executors"] = {
-            name: {k: v for k, v in _run_rig(params, world, name, (10.0,), seconds,
+            name: {k: v for k, v in _run_rig(params, world_path, name, (10.0,), seconds,
                                                 speed, 1).items()
                    if k in ("latency_10hz", "e2e_10hz")}
             for name in compare}
     return results
 
 
-def _run_rig(params: Path, world: np.ndarray, executor: str, rates: tuple[float, ...],
+def _run_rig(params: Path, world_path: Path, executor: str, rates: tuple[float, ...],
              seconds: float, speed: float, repeats: int) -> dict[str, Any]:
     """One rig (the four nodes on ``executor``) driven at each of ``rates``, 10 Hz
     ``repeats`` times."""
     results: dict[str, Any] = {}
     t_setup = time.perf_counter()
-    rig = _Rig(params, executor)
+    rig = _Rig(params, executor, world_path)
     results["startup_s"] = round(time.perf_counter() - t_setup, 2)
     if rig.nodes:
         enc = rig.nodes["encoder_node"].stage.model.range_encoder
@@ -300,11 +370,10 @@ def _run_rig(params: Path, world: np.ndarray, executor: str, rates: tuple[float,
             n = int(rate * seconds)
             step = speed / rate  # the same speed at every rate: queries at speed / 5 m
             drive = [yaw_matrix(0.0, (5.0 + i * step, 1.0, 1.8)) for i in range(n)]
-            scans = _scans(world, drive)
             _reset_stats(rig)
             before = rig.stats()
             cand_before = len(rig.candidates)
-            sent = rig.drive(scans, drive, rate, t0)
+            sent = rig.drive(drive, rate, t0)
             time.sleep(3.0)
             after = rig.stats()
             got = after["range_image_node"]["points"] - before["range_image_node"]["points"]

@@ -136,6 +136,7 @@
       path_period_s: 1.0  # lc2/path (all corrected keyframes) and lc2/loops are published at this period while keyframes or loops are added, seconds. [> 0.0]
       path_max_poses: 10000  # lc2/path holds at most this many keyframes, evenly spaced (the first and latest always); 0 = all. [>= 0, <= 10000000]
       pose_graph_solver: process  # Where the pose-graph node solves: 'process' (a child process, so no solve stalls the nodes) or 'inline' (in its callbacks). [one of process|inline]
+      solver_nice: 10  # Niceness the pose-graph worker process adds to its own, so its solves yield the CPU to the nodes' hot path; 0 = the same. [>= 0, <= 19]
       solver_timeout_s: 30.0  # Longest wait for the pose-graph worker (start, services, graph load / save); a late request is withdrawn, seconds. [> 0.0, <= 3600.0]
       correction_event_m: 0.2  # A solution that moves the corrected pose by more than this is announced ('correction' on lc2/localization_event), metres. [>= 0.0]
       correction_event_deg: 1.0  # A solution that turns the corrected pose by more than this is announced too, degrees. [>= 0.0, <= 180.0]

@@ -381,6 +381,9 @@ class NodesConfig:
     pose_graph_solver: str = _p("process", "Where the pose-graph node solves: 'process' (a child "
                                 "process, so no solve stalls the nodes) or 'inline' (in its "
                                 "callbacks).", choices=("process", "inline"))
+    solver_nice: int = _p(10, "Niceness the pose-graph worker process adds to its own, so its "
+                          "solves yield the CPU to the nodes' hot path; 0 = the same.",
+                          ge=0, le=19)
     solver_timeout_s: float = _p(30.0, "Longest wait for the pose-graph worker (start, services, "
                                  "graph load / save); a late request is withdrawn, seconds.",
                                  gt=0.0, le=3600.0)

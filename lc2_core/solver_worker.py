@@ -346,6 +346,9 @@ def _serve(cfg: Config, path: str, requests: Connection, replies: Connection,
     (after saving the graph through it) or dies."""
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
+    # below the nodes: a batch re-solve (GTSAM's threads on every core) must not take the
+    # CPU the odometry answers and the retrieval chain need
+    os.nice(cfg.nodes.solver_nice)
     try:
         stage, message = start_stage(cfg, path)
     except Exception as exc:

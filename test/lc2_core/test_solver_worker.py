@@ -134,6 +134,16 @@ def test_worker_equals_the_stage_in_process(worker: SolverProcess, tmp_path: Pat
     np.testing.assert_allclose(saved.poses(), ref.corrected_keyframes(), atol=1e-3)  # re-solved
 
 
+def test_the_worker_runs_below_the_nodes_priority(worker: SolverProcess) -> None:
+    """``nodes.solver_nice`` (10) above the parent's niceness, so a batch solve yields the
+    CPU to the nodes' hot path."""
+    import os
+
+    own = os.getpriority(os.PRIO_PROCESS, 0)
+    assert os.getpriority(os.PRIO_PROCESS, worker.process.pid) == min(own + 10, 19)
+    assert _cfg().nodes.solver_nice == 10
+
+
 def test_inline_solver_gives_the_same_replies(worker: SolverProcess) -> None:
     """``nodes.pose_graph_solver: inline`` serves the very same code in this process."""
     reqs = _stream(laps=1)[:200]
