@@ -201,6 +201,7 @@ class _Rig:
         from rclpy.node import Node
         from sensor_msgs.msg import Image, PointCloud2
 
+        from lc2_ros.common import settle_heap
         from lc2_ros.launcher import NodeSpinner, create_nodes, ros_arguments
         from lc2_ros.middleware import use_shipped_profile
         from lc2_ros.watch import DiagnosticsWatcher
@@ -220,6 +221,7 @@ class _Rig:
         else:
             rclpy.init(args=["bench", *ros_arguments(params)], context=self.ctx)
             self.nodes = {n.get_name(): n for n in create_nodes(self.ctx)}
+            settle_heap()  # as the launcher does once its nodes are built
         self.probe = Node("bench_probe", context=self.ctx)
         self.watcher = DiagnosticsWatcher(self.probe)
         # the probe (publisher and collector) always spins on its own executor, so the
