@@ -237,7 +237,7 @@ class _Rig:
         self.publisher = ctx.Process(target=_publisher_main, args=(child, str(world_path), ns),
                                      daemon=True)
         self.publisher.start()
-        self.candidates: dict[int, float] = {}  # stamp -> reception (perf_counter)
+        self.candidates: dict[int, float] = {}  # stamp -> reception (time.monotonic)
         qos = 200
         self.probe.create_subscription(Odometry, "lc2/odom_corrected", self._on_odom, qos)
         self.probe.create_subscription(PointCloud2, "lc2/loop_candidates", self._on_candidates,
@@ -407,20 +407,17 @@ def _run_rig(params: Path, world_path: Path, executor: str, rates: tuple[float, 
 def _e2e(rig: _Rig, sent: dict[int, float]) -> dict[str, Any]:
     """Scan publish -> its candidates received; the node's candidates -> integrated; odometry
     publish -> its corrected odometry received."""
+    from lc2_ros.diagnostics import duration_stats
+
     with rig.lock:
         candidates = dict(rig.candidates)
         corrected = list(rig.corrected)
-
-    def stats(v: list[float]) -> dict[str, float]:
-        a = np.asarray(v)
-        return ({"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)),
-                 "max": float(a.max()), "n": int(a.size)} if a.size else {"n": 0})
 
     got: dict[int, float] = {}
     for t, stamp in corrected:
         got.setdefault(stamp, t)
     per_odom = [(got[s] - rig.odom_sent[s]) * 1e3 for s in sent if s in got and s in rig.odom_sent]
-    return {"scan_to_candidates_ms": stats([(candidates[s] - t) * 1e3 for s, t in sent.items()
-                                            if s in candidates]),
+    to_candidates = [(candidates[s] - t) * 1e3 for s, t in sent.items() if s in candidates]
+    return {"scan_to_candidates_ms": duration_stats(to_candidates),
             "integrate_ms": rig.integrate_ms(),
-            "odom_to_corrected_ms": stats(per_odom)}
+            "odom_to_corrected_ms": duration_stats(per_odom)}

@@ -42,7 +42,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-__all__ = ["NodeDiagnostics", "Throttle"]
+__all__ = ["NodeDiagnostics", "Throttle", "duration_stats"]
 
 class Throttle:
     """At most one log line per kind per period, over a bounded table of kinds.
@@ -83,7 +83,7 @@ class Throttle:
         return self._suppressed.pop(kind, 0)
 
 
-def _stats(values: Iterable[float]) -> dict[str, float | int]:
+def duration_stats(values: Iterable[float]) -> dict[str, float | int]:
     """p50 / p95 / max / n of durations in ms (``{"n": 0}`` when there are none)."""
     a = np.asarray(list(values), dtype=np.float64)
     if not a.size:
@@ -195,8 +195,8 @@ class NodeDiagnostics:
                 "inputs": dict(self._inputs), "outputs": dict(self._outputs),
                 "drops": dict(self._drops), "events": dict(self._events),
                 "last_error": self._last_error,
-                "latency_ms": _stats(self._latency),
-                "series": {k: _stats(v) for k, v in sorted(self._series.items()) if v},
+                "latency_ms": duration_stats(self._latency),
+                "series": {k: duration_stats(v) for k, v in sorted(self._series.items()) if v},
             }
 
     def status(self) -> DiagnosticStatus:
