@@ -15,16 +15,19 @@ Reported:
 * ``latency_10hz``: per node, p50 / p95 of its callbacks' processing time (diagnostics'
   ``latency_ms``) at 10 Hz;
 * ``e2e_10hz``: per query, from publishing its scan to its ``lc2/loop_candidates``
-  received (``scan_to_candidates_ms``, the demo's scan -> candidates); the pose-graph
-  node's own time from receiving a candidate table to its loops decided and in the graph
-  (``integrate_ms``, its diagnostics series: through the worker process); and per
+  received (``scan_to_candidates_ms``, the demo's scan -> candidates) and to its
+  ``lc2/loop_decisions`` received, its loops decided and in the graph
+  (``scan_to_integrated_ms``, the demo's scan -> integrated); the pose-graph node's own
+  time from receiving a candidate table to its loops in the graph (``integrate_ms``, its
+  diagnostics series: through the worker process); and per
   odometry message, from publishing it to its ``lc2/odom_corrected`` received
   (``odom_to_corrected_ms``, the demo's odom -> corrected). ``e2e_10hz_runs`` repeats the
   10 Hz drive ``repeats`` times with the default set-up (``e2e_10hz`` is the first). The
   loop markers (``lc2/loops``) are not timed: they follow on the path timer
   (``nodes.path_period_s``), as a display does not need them sooner;
 * ``sustained``: for each tried scan rate, whether every scan was received and every query
-  went through the whole pipeline; ``max_sustained_hz`` is the highest rate that did;
+  went through the whole pipeline (its loop decisions received); ``max_sustained_hz`` is
+  the highest rate that did;
 * ``executors``: ``latency_10hz`` and ``e2e_10hz`` of the other set-ups (``single``: one
   single-threaded executor; ``multi``: rclpy's multi-threaded executor; ``processes``:
   ``lc2 launch --processes``, per-node latency from ``/diagnostics``), same drive.
@@ -238,10 +241,13 @@ class _Rig:
                                      daemon=True)
         self.publisher.start()
         self.candidates: dict[int, float] = {}  # stamp -> reception (time.monotonic)
+        self.integrated: dict[int, float] = {}  # stamp -> lc2/loop_decisions reception
         qos = 200
         self.probe.create_subscription(Odometry, "lc2/odom_corrected", self._on_odom, qos)
-        self.probe.create_subscription(PointCloud2, "lc2/loop_candidates", self._on_candidates,
-                                       qos)
+        self.probe.create_subscription(PointCloud2, "lc2/loop_candidates",
+                                       lambda m: self._on_table(self.candidates, m), qos)
+        self.probe.create_subscription(PointCloud2, "lc2/loop_decisions",
+                                       lambda m: self._on_table(self.integrated, m), qos)
         self.probe.create_subscription(Image, "lc2/range_image", lambda m: None, qos)
         if self.spinner is not None:
             self.spinner.start()
@@ -273,12 +279,13 @@ class _Rig:
                           if k.startswith("drop.") and v.isdigit()}}
         return out
 
-    def _on_candidates(self, msg: Any) -> None:
+    def _on_table(self, into: dict[int, float], msg: Any) -> None:
+        """A candidate or decision table: its first reception, by the query's stamp."""
         from lc2_core.msgs import stamp_to_ns
 
         now = time.monotonic()
         with self.lock:
-            self.candidates.setdefault(stamp_to_ns(msg.header.stamp), now)
+            into.setdefault(stamp_to_ns(msg.header.stamp), now)
 
     def integrate_ms(self) -> dict[str, Any]:
         """The pose-graph node's ``integrate`` series (since the last reset)."""
@@ -374,20 +381,21 @@ def _run_rig(params: Path, world_path: Path, executor: str, rates: tuple[float, 
             drive = [yaw_matrix(0.0, (5.0 + i * step, 1.0, 1.8)) for i in range(n)]
             _reset_stats(rig)
             before = rig.stats()
-            cand_before = len(rig.candidates)
+            cand_before, done_before = len(rig.candidates), len(rig.integrated)
             sent = rig.drive(drive, rate, t0)
             time.sleep(3.0)
             after = rig.stats()
             got = after["range_image_node"]["points"] - before["range_image_node"]["points"]
             queries = len({int(np.floor(i * step / 5.0 + 1e-9)) for i in range(n)})
             through = len(rig.candidates) - cand_before
+            integrated = len(rig.integrated) - done_before
             drops = {k: {r: c - before[k]["drops"].get(r, 0) for r, c in v["drops"].items()
                          if c > before[k]["drops"].get(r, 0)}
                      for k, v in after.items()}
             sustained[str(rate)] = {"scans": n, "received": got, "queries": queries,
-                                    "candidates": through,
+                                    "candidates": through, "integrated": integrated,
                                     "drops": {k: v for k, v in drops.items() if v},
-                                    "ok": bool(got == n and through == queries)}
+                                    "ok": bool(got == n and through == integrated == queries)}
             if rate == 10.0:
                 runs.append(_e2e(rig, sent))
                 if len(runs) == 1:
@@ -405,12 +413,13 @@ def _run_rig(params: Path, world_path: Path, executor: str, rates: tuple[float, 
 
 
 def _e2e(rig: _Rig, sent: dict[int, float]) -> dict[str, Any]:
-    """Scan publish -> its candidates received; the node's candidates -> integrated; odometry
-    publish -> its corrected odometry received."""
+    """Scan publish -> its candidates received, -> its loop decisions received; the node's
+    candidates -> integrated; odometry publish -> its corrected odometry received."""
     from lc2_ros.diagnostics import duration_stats
 
     with rig.lock:
         candidates = dict(rig.candidates)
+        integrated = dict(rig.integrated)
         corrected = list(rig.corrected)
 
     got: dict[int, float] = {}
@@ -418,6 +427,8 @@ def _e2e(rig: _Rig, sent: dict[int, float]) -> dict[str, Any]:
         got.setdefault(stamp, t)
     per_odom = [(got[s] - rig.odom_sent[s]) * 1e3 for s in sent if s in got and s in rig.odom_sent]
     to_candidates = [(candidates[s] - t) * 1e3 for s, t in sent.items() if s in candidates]
+    to_integrated = [(integrated[s] - t) * 1e3 for s, t in sent.items() if s in integrated]
     return {"scan_to_candidates_ms": duration_stats(to_candidates),
+            "scan_to_integrated_ms": duration_stats(to_integrated),
             "integrate_ms": rig.integrate_ms(),
             "odom_to_corrected_ms": duration_stats(per_odom)}

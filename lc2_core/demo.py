@@ -37,8 +37,8 @@ PACKAGE = Path(__file__).resolve().parent
 
 #: recorded during the live run (small messages only; the clouds are in the input bag).
 LIVE_TOPICS = ("/lc2/odom_corrected", "/lc2/loop_candidates", "/lc2/descriptor",
-               "/lc2/global_pose", "/lc2/map_to_odom", "/lc2/localization_state",
-               "/diagnostics", "/odom", "/tf")
+               "/lc2/loop_decisions", "/lc2/global_pose", "/lc2/map_to_odom",
+               "/lc2/localization_state", "/diagnostics", "/odom", "/tf")
 
 _SIM_CODE = ("sim", "dataset.py", "sensors.py", "presets", "depth.py", "geometry.py",
              "trajectory.py", "geodesy.py", "msgs.py")
@@ -178,21 +178,23 @@ def live_params(cfg: Config, database: Path, graph: Path) -> Config:
 
 def _recorded_latency(recording: Path) -> dict[str, dict[str, float | int]]:
     """End-to-end latency from the recorder's reception times: an output stamped like an
-    ``/odom`` sample (scan and odometry share their stamps) minus that sample's reception."""
+    ``/odom`` sample (scan and odometry share their stamps) minus that sample's reception;
+    ``scan_to_integrated``: a query's loop decisions (its candidates in the graph)."""
     from lc2_core.bagio import Bag
     from lc2_core.msgs import stamp_to_ns
 
     recv: dict[str, dict[int, int]] = {}
     with Bag(recording) as bag:
         wanted = [t for t in ("/odom", "/lc2/odom_corrected", "/lc2/descriptor",
-                              "/lc2/loop_candidates") if t in bag.topics]
+                              "/lc2/loop_candidates", "/lc2/loop_decisions") if t in bag.topics]
         for topic, _type, t_ns, msg in bag.messages(wanted):
             recv.setdefault(topic, {}).setdefault(stamp_to_ns(msg.header.stamp), t_ns)
     odom = recv.get("/odom", {})
     out: dict[str, dict[str, float | int]] = {}
     for topic, label in (("/lc2/odom_corrected", "odom_to_corrected"),
                          ("/lc2/descriptor", "scan_to_descriptor"),
-                         ("/lc2/loop_candidates", "scan_to_candidates")):
+                         ("/lc2/loop_candidates", "scan_to_candidates"),
+                         ("/lc2/loop_decisions", "scan_to_integrated")):
         lat = np.array([(t - odom[s]) * 1e-6 for s, t in recv.get(topic, {}).items()
                         if s in odom], dtype=np.float64)
         if lat.size:

@@ -26,7 +26,12 @@ retrieval node's PointCloud2 table). Publishes, all in ``nodes.map_frame``:
   keyframe or loop: at 100k keyframes that is 13 MB per loop);
 * ``lc2/loops`` visualization_msgs/MarkerArray: a segment per loop from its corrected
   keyframe to its geotag, one LINE_LIST marker per status (green accepted, red rejected,
-  yellow pending); with the path, when loops were added since the last one.
+  yellow pending); with the path, when loops were added since the last one;
+* ``lc2/loop_decisions`` sensor_msgs/PointCloud2 used as a typed table
+  (:mod:`lc2_core.decision_table`), stamped like the query, once per candidate table when
+  its loops are integrated: each of the query's candidates with its status then (pending,
+  accepted, rejected). A candidate table held for its keyframe's odometry is integrated,
+  and announced, when that odometry arrives.
 
 Persistence: with ``nodes.graph_path`` set, the graph is reloaded at start when the file
 exists (a corrupt file is a fatal error naming it), saved by the ``lc2/save_graph`` service
@@ -79,7 +84,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from geometry_msgs.msg import Point, PoseWithCovarianceStamped, TransformStamped
@@ -92,7 +97,7 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-from lc2_core import candidate_table
+from lc2_core import candidate_table, decision_table
 from lc2_core.config import Config
 from lc2_core.errors import Lc2Error, MessageError, StampError
 from lc2_core.geometry import rotation_angle
@@ -123,6 +128,7 @@ from lc2_ros.common import (
     stream_qos,
 )
 from lc2_ros.conversions import (
+    array_to_cloud,
     cloud_to_array,
     make_header,
     matrix_to_odometry,
@@ -131,6 +137,9 @@ from lc2_ros.conversions import (
     odometry_to_matrix,
     stamp_to_ns,
 )
+
+if TYPE_CHECKING:
+    from lc2_core.pipeline import LoopResult
 
 try:
     from tf2_msgs.msg import TFMessage
@@ -226,6 +235,7 @@ class PoseGraphNode(Lc2Node):
         self.pub_path = self.create_publisher(PathMsg, "lc2/path", qos)
         self.pub_tf = self.create_publisher(TransformStamped, "lc2/map_to_odom", qos)
         self.pub_loops = self.create_publisher(MarkerArray, "lc2/loops", qos)
+        self.pub_decisions = self.create_publisher(PointCloud2, "lc2/loop_decisions", qos)
         self.pub_state = self.create_publisher(String, "lc2/localization_state", QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
             durability=DurabilityPolicy.TRANSIENT_LOCAL))
@@ -427,6 +437,8 @@ class PoseGraphNode(Lc2Node):
         elif kind in ("odom", "candidates"):
             if reply.loops:  # the path and markers follow on the path timer
                 self._path_dirty = self._loops_dirty = True
+            for loop in reply.loops:
+                self._publish_decisions(loop)
             if reply.prior is not None:  # an initial pose that waited for this keyframe
                 self._prior_decided(reply.prior, reply, tf=False)  # map -> odom follows
             else:
@@ -438,6 +450,12 @@ class PoseGraphNode(Lc2Node):
             self.diag.warn("odom_reanchored", reply.notice)
         if waiter is not None:
             waiter[1].set_result(reply)
+
+    def _publish_decisions(self, loop: LoopResult) -> None:
+        """``lc2/loop_decisions`` for one integrated query."""
+        header = make_header(loop.stamp_ns, self.cfg.nodes.map_frame)
+        self.pub_decisions.publish(array_to_cloud(decision_table.encode(loop), header))
+        self.diag.published("lc2/loop_decisions")
 
     def _count(self, err: ErrorInfo, reason: str) -> None:
         """A failed input, counted as the guarded subscription counts it in-process."""

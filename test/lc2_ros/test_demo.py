@@ -65,7 +65,7 @@ def test_demo_pipeline_on_a_tiny_town(self_database, own_ros_domain: int, tmp_pa
         assert f"localized from keyframe {first['keyframe']} " in text
     lat = rep["latency_ms"]
     for name in ("range_image_node", "encoder_node", "retrieval_node", "pose_graph_node",
-                 "end_to_end.scan_to_candidates"):
+                 "end_to_end.scan_to_candidates", "end_to_end.scan_to_integrated"):
         assert 0 < lat[name]["p50"] <= lat[name]["p95"] <= lat[name]["max"], name
     # what is printed is what the files hold
     saved = json.loads((out / "report.json").read_text())

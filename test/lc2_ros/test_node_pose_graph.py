@@ -19,11 +19,12 @@ from std_srvs.srv import Trigger
 from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import Marker, MarkerArray
 
-from lc2_core import candidate_table
+from lc2_core import candidate_table, decision_table
 from lc2_core.geometry import yaw_matrix
 from lc2_core.posegraph.online import LoopStatus
 from lc2_ros.conversions import (
     array_to_cloud,
+    cloud_to_array,
     make_header,
     matrix_to_odometry,
     odometry_to_matrix,
@@ -100,10 +101,26 @@ def test_loops_correct_the_drift(ros: Any) -> None:
     states = ros.collect(String, "lc2/localization_state", STATE_QOS)
     paths = ros.collect(PathMsg, "lc2/path", 200)
     markers = ros.collect(MarkerArray, "lc2/loops", 200)
+    decisions = ros.collect(PointCloud2, "lc2/loop_decisions", 200)
+    assert ros.spin_until(lambda: node.pub_decisions.get_subscription_count() > 0)
     od_pub = ros.publisher(Odometry, "odom")
     cand_pub = ros.publisher(PointCloud2, "lc2/loop_candidates")
     gt, od = _trajectories()
     _drive(ros, node, od_pub, cand_pub, gt, od)
+    # one decision table per candidate table, stamped like it: its one candidate, on its
+    # keyframe, held back before the graph's bootstrap and accepted after it
+    queries = range(0, len(od), 10)
+    assert ros.spin_until(lambda: len(decisions) == len(queries))
+    assert [stamp_to_ns(m.header.stamp) for m in decisions] == [T0 + i * S // 10
+                                                                for i in queries]
+    rows = [cloud_to_array(m) for m in decisions]
+    assert all(r.dtype == decision_table.DTYPE and len(r) == 1 for r in rows)
+    assert [int(r["db_index"][0]) for r in rows] == list(queries)
+    graph = node.stage.graph
+    assert [int(r["keyframe"][0]) for r in rows] == [graph.keyframe_of(i / 10 + T0 / S)
+                                                     for i in queries]
+    status = [LoopStatus(int(r["status"][0])) for r in rows]
+    assert status[0] == LoopStatus.PENDING and status[-1] == LoopStatus.ACCEPTED, status
     # map -> odom from the first odometry message after localization on
     assert ros.spin_until(lambda: len(corrected) == len(od) and len(tfs) > 0)
     assert ros.spin_until(lambda: len(tfs) == len(od) - (stamp_to_ns(tfs[0].header.stamp)
@@ -182,12 +199,20 @@ def test_candidates_without_keyframe_and_bad_tables_are_dropped(ros: Any) -> Non
     assert ros.spin_until(lambda: len(node.stage.graph.loops) == 1)
     assert len(node.stage.graph) == 3
     # a candidate ahead of the odometry waits for it
+    decisions = ros.collect(PointCloud2, "lc2/loop_decisions", 10)
+    assert ros.spin_until(lambda: node.pub_decisions.get_subscription_count() > 0)
     cand_pub.publish(_table(T0 + 5 * S // 10, [(3.0, 0.0, 3)]))
     assert ros.spin_until(lambda: node.diag.snapshot()["inputs"]["lc2/loop_candidates"] == 6)
     assert len(node.stage.graph.loops) == 1
+    ros.spin_until(lambda: False, 0.3)
+    assert decisions == []  # not integrated yet: nothing announced
     od_pub.publish(matrix_to_odometry(yaw_matrix(0.0, (3.0, 0, 0)),
                                       make_header(T0 + 5 * S // 10, "odom"), "base_link"))
     assert ros.spin_until(lambda: len(node.stage.graph.loops) == 2)
+    assert ros.spin_until(lambda: len(decisions) == 1)
+    assert stamp_to_ns(decisions[0].header.stamp) == T0 + 5 * S // 10
+    (row,) = cloud_to_array(decisions[0])
+    assert (int(row["db_index"]), int(row["keyframe"])) == (3, 3)
 
 
 def test_odometry_in_other_frames_is_dropped_unless_adopted(ros: Any) -> None:
