@@ -560,6 +560,12 @@ class OdomResult:
     prior: PriorDecision | None = None
 
 
+def _deferring(graph: OnlinePoseGraph) -> OnlinePoseGraph:
+    """``graph``, its batch solves deferred to :meth:`PoseGraphStage.resolve`."""
+    graph.defer_solves = True
+    return graph
+
+
 class PoseGraphStage:
     """Keyframes into the online GTSAM graph, loops from retrieval (the pose_graph_node's core).
 
@@ -581,8 +587,8 @@ class PoseGraphStage:
 
         self._cfg = cfg
         self._tol_ns = int(cfg.keyframe.stamp_tolerance_s * 1e9)
-        self.graph = graph if graph is not None else OnlinePoseGraph(
-            cfg.pose_graph, cfg.keyframe.stamp_tolerance_s)
+        self.graph = _deferring(graph if graph is not None else OnlinePoseGraph(
+            cfg.pose_graph, cfg.keyframe.stamp_tolerance_s))
         after = round(self.graph.stamps[-1] * 1e9) if len(self.graph) else None
         self.gate = OdometryGate(cfg.keyframe, after_ns=after)
         self.selector = KeyframeSelector(cfg.keyframe)
@@ -687,12 +693,21 @@ class PoseGraphStage:
         messages dropped. The odometry clock is kept (odometry goes on as before)."""
         from lc2_core.posegraph.online import OnlinePoseGraph
 
-        self.graph = OnlinePoseGraph(self.graph.cfg, self.graph.stamp_tolerance_s)
+        self.graph = _deferring(OnlinePoseGraph(self.graph.cfg, self.graph.stamp_tolerance_s))
         self.selector = KeyframeSelector(self._cfg.keyframe)
         self._recent.clear()
         self._pending.clear()
         self._held_prior = None
         self._map_to_odom = np.eye(4)
+
+    def resolve(self) -> bool:
+        """Run the graph's deferred batch solve, if one is due (:meth:`OnlinePoseGraph.
+        resolve`): callers run it after answering each input; returns whether one ran."""
+        if not self.graph.resolve():
+            return False
+        if len(self.graph):
+            self._map_to_odom = self.graph.map_to_odom()
+        return True
 
     def relocalize(self) -> None:
         """Forget the initial pose and re-decide the map frame from the loops
@@ -704,7 +719,7 @@ class PoseGraphStage:
     def replace_graph(self, graph: OnlinePoseGraph) -> None:
         """Continue with ``graph`` (e.g. :meth:`OnlinePoseGraph.load` at run time): odometry
         older than its last keyframe is refused from now on (as after a resume at start)."""
-        self.graph = graph
+        self.graph = _deferring(graph)
         after = round(graph.stamps[-1] * 1e9) if len(graph) else None
         self.gate = OdometryGate(self._cfg.keyframe, after_ns=after)
         self.selector = KeyframeSelector(self._cfg.keyframe)
@@ -724,7 +739,8 @@ class PoseGraphStage:
         n = len(self.graph)
         keep = int(np.searchsorted(self.graph.stamps, sample.stamp_ns * 1e-9, side="left"))
         if keep == 0 and n:
-            self.graph = OnlinePoseGraph(self.graph.cfg, self.graph.stamp_tolerance_s)
+            self.graph = _deferring(OnlinePoseGraph(self.graph.cfg,
+                                                    self.graph.stamp_tolerance_s))
         elif keep < n:
             self.graph.truncate(keep)
         self._map_to_odom = self.graph.map_to_odom() if keep else np.eye(4)

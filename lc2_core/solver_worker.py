@@ -18,6 +18,12 @@ the latest keyframe's pose and covariance, failures (class, reason, message: the
 drops exactly as with the stage in-process), notices and, when asked or after loops or a
 localization event, a :class:`GraphView` of the corrected keyframes and loops.
 
+A batch solve that a request called for (:meth:`~lc2_core.pipeline.PoseGraphStage.resolve`:
+a bootstrap or re-solve, deferred by the graph) runs right after that request's reply has
+been sent, so the query is answered without waiting for it; its result follows unasked, as
+a reply of kind ``resolve`` and seq 0. :class:`InlineSolver` does the same, so both make the
+same decisions and answer the same, whatever the load.
+
 Life of the child: it loads the graph (``nodes.graph_path``) and answers request 0 with its
 state or the load error; it exits when it is told to stop, when the parent closes its end of
 the pipe, or when the parent dies (it checks its parent every second), so no orphan stays.
@@ -164,7 +170,8 @@ class Reply:
     """What one request did: everything the node publishes for it.
 
     Attributes:
-        seq: the request's number (0: the child's start).
+        seq: the request's number (0: the child's start, or a re-solve it ran between
+            requests, kind ``resolve``).
         kind: the request's kind (``start`` for request 0).
         error: what the request raised (nothing changed), else None.
         stamp_ns: the odometry stamp (odom), else -1.
@@ -316,6 +323,8 @@ class InlineSolver:
         """Serve ``req`` now; returns its number (its reply waits in :meth:`replies`)."""
         self._seq += 1
         self._out.append(handle(self.stage, self._seq, req, self._max_poses))
+        if self.stage.graph.resolve_due:  # as the child does after the reply
+            self._out.append(_resolve(self.stage, self._max_poses))
         return self._seq
 
     def replies(self) -> list[Reply]:
@@ -386,8 +395,20 @@ def _serve(cfg: Config, path: str, requests: Connection, replies: Connection,
             reply = Reply(seq, req.kind, error=ErrorInfo.of(exc))
         try:
             replies.send(reply)
+            if stage.graph.resolve_due:  # after the reply: the query is not held up by it
+                replies.send(_resolve(stage, max_poses))
         except (BrokenPipeError, OSError):
             return
+
+
+def _resolve(stage: PoseGraphStage, max_poses: int) -> Reply:
+    """The graph's deferred batch solve, run after the reply to the request that called for
+    it; its reply (seq 0, kind ``resolve``) carries the new solution, or what it raised."""
+    try:
+        stage.resolve()
+    except Exception as exc:
+        return Reply(0, "resolve", error=ErrorInfo.of(exc))
+    return _reply(stage, 0, "resolve", True, False, max_poses)
 
 
 class SolverProcess:

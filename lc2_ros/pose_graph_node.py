@@ -434,8 +434,8 @@ class PoseGraphNode(Lc2Node):
                 self._publish_path(reply.view)
                 if self._loops_dirty:
                     self._publish_loops(reply.view)
-        elif kind in ("odom", "candidates"):
-            if reply.loops:  # the path and markers follow on the path timer
+        elif kind in ("odom", "candidates", "resolve"):
+            if reply.loops or kind == "resolve":  # the path and markers follow on the timer
                 self._path_dirty = self._loops_dirty = True
             for loop in reply.loops:
                 self._publish_decisions(loop)

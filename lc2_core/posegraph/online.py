@@ -26,6 +26,16 @@ rank and descriptor gates, then:
   suspect (a bootstrap misled by false loops): everything is re-solved in batch as in the
   bootstrap.
 
+Batch solves - the bootstrap, those re-solves and the one that re-estimates the odometry
+stiffness each time the accepted loops have doubled - cost the whole graph. With
+:attr:`OnlinePoseGraph.defer_solves` (:class:`~lc2_core.pipeline.PoseGraphStage` sets it)
+they are *deferred*: the loop or keyframe that calls for one returns at once (its loops
+decided incrementally, or still held), :meth:`OnlinePoseGraph.resolve` runs the solve, and
+every change of the graph (a keyframe, a loop, an initial pose, a check, a save ...) runs a
+due one first. Its callers run it right after answering the input that called for it - the
+pose-graph worker once its reply is sent, the in-process solver and ``lc2 offline`` after
+each input - so that query is not held up by it, and every caller makes the same decisions.
+
 An *initial pose* (:meth:`OnlinePoseGraph.set_pose_prior`, ``/initialpose`` in the node) is
 a prior factor on one keyframe (pose and covariance; ``mode: planar`` uses x, y and yaw).
 While no accepted loop holds the graph it fixes the map frame: the estimate moves rigidly so
@@ -63,12 +73,13 @@ saved estimate until its next update (the rebuilt iSAM2's first step would move 
 from __future__ import annotations
 
 import bisect
+import contextlib
 import dataclasses
 import json
 import logging
 import math
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from enum import IntEnum, StrEnum
 from pathlib import Path
@@ -317,6 +328,10 @@ class OnlinePoseGraph:
         # accepted loops at the last batch solve, and accepted one by one since: the
         # rotation sigma is estimated again each time they have doubled
         self._solved_with, self._accepted_since = 0, 0
+        #: batch solves wait for :meth:`resolve` (or the next change) instead of running in
+        #: the call that asks for them (see the module)
+        self.defer_solves = False
+        self._due, self._due_why = False, ""  # a batch solve is due; why, for the log
         # merged keyframes (see the module): [0, _base) left iSAM2, their poses frozen
         self._base = 0
         self._base_prior: tuple[np.ndarray, np.ndarray] | None = None  # mean, tangent cov
@@ -391,12 +406,44 @@ class OnlinePoseGraph:
 
     # ------------------------------------------------------------------ keyframes
 
+    @property
+    def resolve_due(self) -> bool:
+        """Whether a deferred batch solve waits for :meth:`resolve` (see the module)."""
+        return self._due
+
+    def resolve(self) -> bool:
+        """Run the deferred batch solve, if one is due; returns whether one ran."""
+        if not self._due:
+            return False
+        why, self._due, self._due_why = self._due_why, False, ""
+        if why:
+            log.info("online: %s", why)
+        self._bootstrap()
+        return True
+
+    @contextlib.contextmanager
+    def _solving_now(self) -> Iterator[None]:
+        """Batch solves asked for inside run at once (an operator's localization request
+        waits for its outcome), whatever :attr:`defer_solves` says."""
+        defer, self.defer_solves = self.defer_solves, False
+        try:
+            yield
+        finally:
+            self.defer_solves = defer
+
+    def _schedule(self, why: str = "") -> None:
+        """A batch solve is needed: now, or with :attr:`defer_solves` at :meth:`resolve`."""
+        self._due, self._due_why = True, why
+        if not self.defer_solves:
+            self.resolve()
+
     def add_keyframe(self, stamp: float, odom_pose: np.ndarray) -> int:
         """Add a keyframe (``T_odom_base`` at ``stamp``); returns its index.
 
         Raises:
             PoseGraphError: a non-finite pose or a stamp not after the previous keyframe.
         """
+        self.resolve()
         pose = np.asarray(odom_pose, dtype=np.float64)
         if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
             raise PoseGraphError("keyframe pose must be a finite 4 x 4 matrix")
@@ -428,12 +475,14 @@ class OnlinePoseGraph:
             self._process(recheck=True)
         elif self._base > 0:
             self._warm_gate()
-        self._maybe_merge()
+        if not self._due:  # (else the due solve first: the next change runs both)
+            self._maybe_merge()
         return k
 
     def truncate(self, n: int) -> None:
         """Keep the first ``n`` (>= 1) keyframes and their loops: the odometry clock was
         re-anchored before the others (:class:`lc2_core.pipeline.PoseGraphStage`)."""
+        self.resolve()
         estimate = self.poses()[:n]
         if n <= self._base:  # back before the merged part: the whole graph again
             self._base, self._base_prior, self._frozen = 0, None, []
@@ -590,6 +639,7 @@ class OnlinePoseGraph:
             LoopLimitError: its keyframe already holds ``max_loops_per_keyframe`` loops
                 (a flood; nothing is changed).
         """
+        self.resolve()
         k = self.keyframe_of(candidate.query_stamp)
         if self._per_keyframe.get(k, 0) >= self.cfg.max_loops_per_keyframe:
             raise LoopLimitError("loops_per_keyframe", f"keyframe {k} already has "
@@ -689,7 +739,7 @@ class OnlinePoseGraph:
             if n >= self.cfg.online_min_loops and (
                     n >= SPAN_WAIVER * self.cfg.online_min_loops
                     or self._span(pending) >= self.cfg.online_min_span_m):
-                self._bootstrap()
+                self._schedule()
             return
         for rec in pending:
             edge = self._edge(rec)
@@ -713,17 +763,15 @@ class OnlinePoseGraph:
                 and self._accepted_since >= max(self._solved_with, MIN_LOOPS // 2)):
             # twice the loops of the last estimate: estimate the stiffness again (a
             # logarithmic number of batch solves; the first bootstrap often had too few)
-            log.info("online: %d loops accepted since the last batch solve; re-solving to "
-                     "estimate the odometry stiffness", self._accepted_since)
-            self._bootstrap()
+            self._schedule(f"{self._accepted_since} loops accepted since the last batch "
+                           "solve; re-solving to estimate the odometry stiffness")
         elif self._reject_streak >= 2 * self.cfg.online_min_loops:
             # Every recent loop disagrees with the graph: the graph, not the loops, is
             # likely wrong (e.g. a bootstrap on too few loops). Re-solve everything in batch.
-            log.info("online: %d loops in a row rejected; batch re-solve of all loops",
-                     self._reject_streak)
+            why = f"{self._reject_streak} loops in a row rejected; batch re-solve of all loops"
             self._reject_streak = 0  # a re-solve that fails is not retried on every loop
-            self._bootstrap()
-        if recheck:
+            self._schedule(why)
+        if recheck and not self._due:  # (a re-solve re-decides the loops a check would test)
             self._recheck()
 
     def _pending(self) -> list[LoopRecord]:
@@ -1004,8 +1052,10 @@ class OnlinePoseGraph:
             PoseGraphError: a non-finite pose or covariance, a covariance that gives no
                 usable axis or is not positive definite on the axes it gives.
         """
+        self.resolve()
         k = self._keyframe_at_or_after(stamp)
-        return self._apply_prior(self._make_prior(k, pose, cov_ros))
+        with self._solving_now():  # the decision may rest on a batch solve: made here
+            return self._apply_prior(self._make_prior(k, pose, cov_ros))
 
     def _keyframe_at_or_after(self, stamp: float) -> int:
         k = bisect.bisect_left(self._stamps, stamp - self.stamp_tolerance_s)
@@ -1101,7 +1151,7 @@ class OnlinePoseGraph:
         again in batch from all of them. The current estimate stays as the start of that
         solve, held only by the weak anchor."""
         estimate = self.poses()[self._base:] if self._stamps else np.zeros((0, 4, 4))
-        self._prior = None
+        self._prior, self._due, self._due_why = None, False, ""  # (its bootstrap re-solves all)
         for rec in self._window_loops():  # merged keyframes keep their loops' verdicts
             if rec.status == LoopStatus.ACCEPTED or (
                     rec.status == LoopStatus.REJECTED and _retestable(rec.decision.reason)):
@@ -1112,7 +1162,8 @@ class OnlinePoseGraph:
         if self._stamps:
             self._restart(estimate)
             self._bootstrapped = False  # (merged keyframes: the window is solved again)
-            self._process()
+            with self._solving_now():  # a request that asks for the bootstrap: done in it
+                self._process()
         log.info("relocalize: %d loops to re-decide", sum(
             r.status == LoopStatus.PENDING for r in self._loops))
 
@@ -1165,10 +1216,12 @@ class OnlinePoseGraph:
         """Process pending loops, re-solve in batch when loops are held back (so the final
         decisions are the batch solve's), then re-test every loop once (outside the
         schedule)."""
+        self.resolve()
         self._process()
         window = self._window_loops()
-        if any(r.status == LoopStatus.REJECTED and _retestable(r.decision.reason)
-               for r in window):
+        if self._due or any(r.status == LoopStatus.REJECTED and _retestable(r.decision.reason)
+                            for r in window):
+            self._due = False  # (the solve below is the one due)
             self._bootstrap()
         if self._bootstrapped and self.cfg.online_max_checks:
             for _ in range(math.ceil(len(window) / self.cfg.online_max_checks)):
@@ -1178,6 +1231,7 @@ class OnlinePoseGraph:
 
     def save(self, path: str | Path) -> None:
         """Write the state to one ``.npz`` (atomic; plain arrays and a JSON string)."""
+        self.resolve()
         cands = [r.candidate for r in self._loops]
         meta = {"format": STATE_FORMAT, "version": _STATE_VERSION,
                 "config": dataclasses.asdict(self.cfg),

@@ -74,10 +74,15 @@ def worker() -> Iterator[SolverProcess]:
         assert proc.process.exitcode is not None  # it stopped
 
 
-def _run(solver: SolverProcess | InlineSolver, reqs: list[Request]) -> list[Reply]:
+def _run(solver: SolverProcess | InlineSolver, reqs: list[Request],
+         solves: list[Reply] | None = None) -> list[Reply]:
+    """The replies to ``reqs``; the batch solves' own replies (seq 0) go to ``solves``."""
     seqs = [solver.submit(r) for r in reqs]
     solver.wait(seqs[-1], 60.0)
     out = solver.replies()
+    if solves is not None:
+        solves += [r for r in out if r.kind == "resolve"]
+    out = [r for r in out if r.kind != "resolve"]
     assert [r.seq for r in out] == seqs  # one reply per request, in order
     return out
 
@@ -89,17 +94,22 @@ def test_worker_equals_the_stage_in_process(worker: SolverProcess, tmp_path: Pat
     reqs = _stream()
     ref = PoseGraphStage(_cfg())
     want_m2o, want_kf = [], []
-    for r in reqs:
+    solves = 0
+    for r in reqs:  # each input answered, then the batch solve it called for (as the worker)
         if r.kind == "odom":
             res = ref.on_odom(r.stamp_ns, r.pose)
             want_m2o.append(ref.map_to_odom.copy())
             want_kf.append(res.keyframe)
         else:
             ref.on_candidates(r.stamp_ns, r.candidates)
+        solves += ref.resolve()
     ref.relocalize()
     path = tmp_path / "graph.npz"
+    batch: list[Reply] = []
     replies = _run(worker, [*reqs, Request("relocalize"), Request("view"),
-                            Request("save", path=str(path))])
+                            Request("save", path=str(path))], batch)
+    # the bootstrap (and re-solves) came after the replies of the inputs that called for them
+    assert len(batch) == solves > 0 and all(r.seq == 0 and r.error is None for r in batch)
     odom = [r for r in replies if r.kind == "odom"]
     assert all(r.error is None for r in replies)
     assert [r.keyframe for r in odom] == want_kf
@@ -119,7 +129,7 @@ def test_worker_equals_the_stage_in_process(worker: SolverProcess, tmp_path: Pat
     for r in ref.graph.loops:
         statuses[r.candidate.db_index % 25 == 0].add(r.status)
     assert replies[-4].state == "localized"  # the stream's end, before relocalize
-    assert replies[-3].state == ref.graph.state
+    assert replies[-3].state == ref.graph.state  # relocalize bootstraps again in its request
     assert LoopStatus.ACCEPTED in statuses[False] and LoopStatus.ACCEPTED not in statuses[True]
     np.testing.assert_allclose(view.poses, ref.corrected_keyframes(), atol=1e-9)
     np.testing.assert_array_equal(view.stamps, ref.graph.stamps)

@@ -141,3 +141,50 @@ def test_bootstrap_in_a_small_area_after_enough_loops(square):
         og.add_loop(LoopCandidate(stamps[i], i, i, *gt[i, :3, 3]))
     assert og.bootstrapped
     assert sum(r.status == LoopStatus.ACCEPTED for r in og.loops) == SPAN_WAIVER * 3
+
+
+def _run_deferred(stamps, odom, cands, idle: bool):
+    """The online run with batch solves deferred: resolved after each call (``idle``, as the
+    pose-graph worker does after each reply) or only by the next change."""
+    og = OnlinePoseGraph(CFG)
+    og.defer_solves = True
+    solves, ci = 0, 0
+    for i in range(len(stamps)):
+        og.add_keyframe(stamps[i], odom[i])
+        solves += idle and og.resolve()
+        while ci < len(cands) and cands[ci].query_index == i:
+            og.add_loop(cands[ci])
+            solves += idle and og.resolve()
+            ci += 1
+    og.run_check()
+    return og, solves
+
+
+def test_deferred_batch_solves_leave_the_query_and_decide_the_same(square):
+    stamps, gt, odom = square
+    cands = _candidates(stamps, gt)
+    og = OnlinePoseGraph(CFG)
+    og.defer_solves = True
+    for i in range(len(stamps)):
+        og.add_keyframe(stamps[i], odom[i])
+    held = 0
+    while not og.resolve_due:
+        rec = og.add_loop(cands[held])
+        held += 1
+    # the loop that called for the bootstrap came back at once, still held ...
+    assert held >= CFG.online_min_loops and not og.bootstrapped
+    assert rec.status == LoopStatus.PENDING and og.state == "localizing"
+    assert og.resolve() and not og.resolve_due and not og.resolve()  # ... solved here
+    assert og.bootstrapped and rec.status != LoopStatus.PENDING
+    # resolved after every call or only by the next change: the same graph
+    idle, solves = _run_deferred(stamps, odom, cands, idle=True)
+    lazy, _ = _run_deferred(stamps, odom, cands, idle=False)
+    assert solves >= 1
+    assert [(r.status, r.decision.reason) for r in idle.loops] == \
+        [(r.status, r.decision.reason) for r in lazy.loops]
+    np.testing.assert_allclose(idle.poses(), lazy.poses(), atol=1e-9)
+    # and the decisions of solving in the call that asks (the default)
+    now = _run_online(stamps, odom, cands)
+    assert [r.status for r in idle.loops] == [r.status for r in now.loops]
+    assert sum(r.status == LoopStatus.ACCEPTED for r in idle.loops) == len(cands) - 6
+    np.testing.assert_allclose(idle.poses()[:, :3, 3], now.poses()[:, :3, 3], atol=0.05)
