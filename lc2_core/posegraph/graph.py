@@ -426,6 +426,10 @@ def candidates_to_loops(candidates: list[LoopCandidate], keyframe_stamps: np.nda
     return out
 
 
+#: RANSAC hypotheses of :func:`align_4dof` scored at once (bounds its memory on big graphs).
+_RANSAC_CHUNK = 50
+
+
 def align_4dof(src: np.ndarray, dst: np.ndarray, inlier_m: float, iterations: int = 200,
                seed: int = 0) -> np.ndarray:
     """Robust yaw + translation transform ``T`` with ``dst ~ T @ src`` (RANSAC, then LS).
@@ -464,15 +468,26 @@ def align_4dof(src: np.ndarray, dst: np.ndarray, inlier_m: float, iterations: in
         pred = src[:, :2] @ t[:2, :2].T + t[:2, 3]
         return np.linalg.norm(pred - dst[:, :2], axis=1) <= inlier_m
 
-    best = np.zeros(len(src), dtype=bool)
-    for _ in range(iterations):
-        i, j = rng.choice(len(src), size=2, replace=False)
-        if np.linalg.norm(src[i, :2] - src[j, :2]) < 1e-6:
-            continue
-        mask = inliers(fit(np.array([i, j])))
-        if mask.sum() > best.sum():
-            best = mask
-    if best.sum() < 2:
+    # every hypothesis is a pair's exact fit; they are scored together, a chunk at a time
+    # (the pairs drawn and the first best one kept are those of one pair at a time)
+    pairs = np.array([rng.choice(len(src), size=2, replace=False) for _ in range(iterations)])
+    best, most = np.zeros(len(src), dtype=bool), 0
+    for lo in range(0, len(pairs), _RANSAC_CHUNK):
+        a, b = src[pairs[lo:lo + _RANSAC_CHUNK], :2], dst[pairs[lo:lo + _RANSAC_CHUNK], :2]
+        ca, cb = a.mean(1), b.mean(1)
+        h = np.einsum("pki,pkj->pij", a - ca[:, None], b - cb[:, None])
+        yaw = np.arctan2(h[:, 0, 1] - h[:, 1, 0], h[:, 0, 0] + h[:, 1, 1])
+        c, s = np.cos(yaw), np.sin(yaw)
+        rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], 1)  # (P, 2, 2)
+        t = cb - np.einsum("pij,pj->pi", rot, ca)
+        pred = np.einsum("kj,pij->pki", src[:, :2], rot) + t[:, None]
+        masks = np.linalg.norm(pred - dst[None, :, :2], axis=2) <= inlier_m
+        counts = masks.sum(1)
+        counts[np.linalg.norm(a[:, 0] - a[:, 1], axis=1) < 1e-6] = 0  # coincident: no fit
+        k = int(np.argmax(counts))
+        if counts[k] > most:
+            best, most = masks[k], int(counts[k])
+    if most < 2:
         return np.eye(4)
     t = fit(np.flatnonzero(best))
     refined = inliers(t)

@@ -31,10 +31,12 @@ stiffness each time the accepted loops have doubled - cost the whole graph. With
 :attr:`OnlinePoseGraph.defer_solves` (:class:`~lc2_core.pipeline.PoseGraphStage` sets it)
 they are *deferred*: the loop or keyframe that calls for one returns at once (its loops
 decided incrementally, or still held), :meth:`OnlinePoseGraph.resolve` runs the solve, and
-every change of the graph (a keyframe, a loop, an initial pose, a check, a save ...) runs a
-due one first. Its callers run it right after answering the input that called for it - the
-pose-graph worker once its reply is sent, the in-process solver and ``lc2 offline`` after
-each input - so that query is not held up by it, and every caller makes the same decisions.
+every other change of the graph (a keyframe, an initial pose, a check, a save ...) runs a
+due one first; loops added meanwhile (the other rows of a candidate table) wait with it,
+held or tested on arrival, and the solve decides them again. Its callers run it right after
+answering the input that called for it - the pose-graph worker once its reply is sent, the
+in-process solver and ``lc2 offline`` after each input - so that query is not held up by
+it, and every caller makes the same decisions.
 
 An *initial pose* (:meth:`OnlinePoseGraph.set_pose_prior`, ``/initialpose`` in the node) is
 a prior factor on one keyframe (pose and covariance; ``mode: planar`` uses x, y and yaw).
@@ -639,7 +641,6 @@ class OnlinePoseGraph:
             LoopLimitError: its keyframe already holds ``max_loops_per_keyframe`` loops
                 (a flood; nothing is changed).
         """
-        self.resolve()
         k = self.keyframe_of(candidate.query_stamp)
         if self._per_keyframe.get(k, 0) >= self.cfg.max_loops_per_keyframe:
             raise LoopLimitError("loops_per_keyframe", f"keyframe {k} already has "
