@@ -405,18 +405,19 @@ class OfflinePipeline:
         except Lc2Error as exc:
             self.drop(getattr(exc, "reason", None) or "bad_initial_pose", str(exc))
             return
-        self._idle()
+        self._idle("initial_pose")
         self.counts[f"initial_pose.{decision.reason if decision else 'held'}"] += 1
         if not localized:
             self.retrieval.set_position_prior(np.asarray(pose)[:2, 3],
                                               np.asarray(cov_ros)[:2, :2])
         self._follow_state()
 
-    def _idle(self) -> None:
-        """What the pose-graph worker does after answering an input: a deferred batch solve
-        (:meth:`~lc2_core.pipeline.PoseGraphStage.resolve`, timed as ``pose_graph_batch``)."""
+    def _idle(self, after: str) -> None:
+        """What the pose-graph worker does after answering an input of kind ``after``: the
+        graph's deferred work (:meth:`~lc2_core.pipeline.PoseGraphStage.resolve`, timed as
+        ``pose_graph_batch``)."""
         t0 = time.perf_counter()
-        if self.graph.resolve():
+        if self.graph.resolve(after):
             self._timers["pose_graph_batch"].add(t0)
 
     def _follow_state(self) -> None:
@@ -476,7 +477,6 @@ class OfflinePipeline:
             res = None
         finally:
             self._timers["pose_graph"].add(t0)
-        self._idle()
         if res is not None:
             self._odom[0].append(res.stamp_ns)
             self._odom[1].append(np.asarray(ev.pose, dtype=np.float64))
@@ -561,7 +561,7 @@ class OfflinePipeline:
             self.drop(getattr(exc, "reason", None) or "bad_candidate", str(exc))
         finally:
             self._timers["pose_graph"].add(t0)
-        self._idle()
+        self._idle("candidates")
         self._follow_state()
 
     def finish(self) -> OfflineRun:
@@ -569,7 +569,7 @@ class OfflinePipeline:
         from lc2_core.posegraph.online import count_loops
 
         g = self.graph.graph
-        g.resolve()  # (none is left due after an input; a graph given in may hold one)
+        g.resolve()  # what the last inputs left due (the node runs it when it saves at the end)
         # graph stamps are float seconds (~0.2 us resolution at epoch times): take the
         # nearest accepted sample's exact integer stamp and pose
         ns = np.asarray(self._odom[0], dtype=np.int64)

@@ -700,10 +700,15 @@ class PoseGraphStage:
         self._held_prior = None
         self._map_to_odom = np.eye(4)
 
-    def resolve(self) -> bool:
-        """Run the graph's deferred batch solve, if one is due (:meth:`OnlinePoseGraph.
-        resolve`): callers run it after answering each input; returns whether one ran."""
-        if not self.graph.resolve():
+    def resolve(self, after: str) -> bool:
+        """The graph's deferred work (:meth:`OnlinePoseGraph.resolve`: a batch solve, a
+        re-check), run by every caller right after answering an input of kind ``after``
+        (a :data:`lc2_core.solver_worker.KINDS` name) - except odometry: a query's candidate
+        table follows its keyframe's odometry within tens of ms, and must not wait behind a
+        re-check that keyframe scheduled (the table, or the next keyframe, runs it). The
+        pose-graph worker, the in-process solver and ``lc2 offline`` all follow this rule,
+        so they make the same decisions. Returns whether anything ran."""
+        if after == "odom" or not self.graph.resolve():
             return False
         if len(self.graph):
             self._map_to_odom = self.graph.map_to_odom()

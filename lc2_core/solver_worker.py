@@ -18,11 +18,12 @@ the latest keyframe's pose and covariance, failures (class, reason, message: the
 drops exactly as with the stage in-process), notices and, when asked or after loops or a
 localization event, a :class:`GraphView` of the corrected keyframes and loops.
 
-A batch solve that a request called for (:meth:`~lc2_core.pipeline.PoseGraphStage.resolve`:
-a bootstrap or re-solve, deferred by the graph) runs right after that request's reply has
-been sent, so the query is answered without waiting for it; its result follows unasked, as
-a reply of kind ``resolve`` and seq 0. :class:`InlineSolver` does the same, so both make the
-same decisions and answer the same, whatever the load.
+Work that a request called for and the graph deferred (a bootstrap, a re-solve, a
+scheduled re-check: :meth:`~lc2_core.pipeline.PoseGraphStage.resolve`, which also says why
+not after odometry) runs right after that request's reply has been sent, so the query is
+answered without waiting for it; its result follows unasked, as a reply of kind
+``resolve`` and seq 0. :class:`InlineSolver` does the same, so both make the same decisions
+and answer the same, whatever the load.
 
 Life of the child: it loads the graph (``nodes.graph_path``) and answers request 0 with its
 state or the load error; it exits when it is told to stop, when the parent closes its end of
@@ -323,8 +324,9 @@ class InlineSolver:
         """Serve ``req`` now; returns its number (its reply waits in :meth:`replies`)."""
         self._seq += 1
         self._out.append(handle(self.stage, self._seq, req, self._max_poses))
-        if self.stage.graph.resolve_due:  # as the child does after the reply
-            self._out.append(_resolve(self.stage, self._max_poses))
+        settled = _settle(self.stage, req.kind, self._max_poses)  # as the child does
+        if settled is not None:
+            self._out.append(settled)
         return self._seq
 
     def replies(self) -> list[Reply]:
@@ -395,17 +397,22 @@ def _serve(cfg: Config, path: str, requests: Connection, replies: Connection,
             reply = Reply(seq, req.kind, error=ErrorInfo.of(exc))
         try:
             replies.send(reply)
-            if stage.graph.resolve_due:  # after the reply: the query is not held up by it
-                replies.send(_resolve(stage, max_poses))
+            settled = _settle(stage, req.kind, max_poses)  # after the reply: not in its way
+            if settled is not None:
+                replies.send(settled)
         except (BrokenPipeError, OSError):
             return
 
 
-def _resolve(stage: PoseGraphStage, max_poses: int) -> Reply:
-    """The graph's deferred batch solve, run after the reply to the request that called for
-    it; its reply (seq 0, kind ``resolve``) carries the new solution, or what it raised."""
+def _settle(stage: PoseGraphStage, kind: str, max_poses: int) -> Reply | None:
+    """After the reply to a request of ``kind``: the graph's deferred work
+    (:meth:`PoseGraphStage.resolve`); its reply (seq 0, kind ``resolve``) carries the new
+    solution or what it raised, None when nothing ran."""
+    if not stage.graph.resolve_due:
+        return None
     try:
-        stage.resolve()
+        if not stage.resolve(kind):
+            return None
     except Exception as exc:
         return Reply(0, "resolve", error=ErrorInfo.of(exc))
     return _reply(stage, 0, "resolve", True, False, max_poses)

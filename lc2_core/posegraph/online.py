@@ -27,16 +27,14 @@ rank and descriptor gates, then:
   bootstrap.
 
 Batch solves - the bootstrap, those re-solves and the one that re-estimates the odometry
-stiffness each time the accepted loops have doubled - cost the whole graph. With
-:attr:`OnlinePoseGraph.defer_solves` (:class:`~lc2_core.pipeline.PoseGraphStage` sets it)
-they are *deferred*: the loop or keyframe that calls for one returns at once (its loops
-decided incrementally, or still held), :meth:`OnlinePoseGraph.resolve` runs the solve, and
-every other change of the graph (a keyframe, an initial pose, a check, a save ...) runs a
-due one first; loops added meanwhile (the other rows of a candidate table) wait with it,
-held or tested on arrival, and the solve decides them again. Its callers run it right after
-answering the input that called for it - the pose-graph worker once its reply is sent, the
-in-process solver and ``lc2 offline`` after each input - so that query is not held up by
-it, and every caller makes the same decisions.
+stiffness each time the accepted loops have doubled - cost the whole graph, and a scheduled
+re-check tens of ms. With :attr:`OnlinePoseGraph.defer_solves`
+(:class:`~lc2_core.pipeline.PoseGraphStage` sets it) they are *deferred*: the loop or
+keyframe that calls for one returns at once (its loops decided incrementally, or still
+held), :meth:`OnlinePoseGraph.resolve` runs the work, and every other change of the graph
+(a keyframe, an initial pose, a check, a save ...) runs due work first; loops added
+meanwhile wait with it, held or tested on arrival, and a solve decides them again.
+:meth:`~lc2_core.pipeline.PoseGraphStage.resolve` says when its callers run it.
 
 An *initial pose* (:meth:`OnlinePoseGraph.set_pose_prior`, ``/initialpose`` in the node) is
 a prior factor on one keyframe (pose and covariance; ``mode: planar`` uses x, y and yaw).
@@ -334,6 +332,7 @@ class OnlinePoseGraph:
         #: the call that asks for them (see the module)
         self.defer_solves = False
         self._due, self._due_why = False, ""  # a batch solve is due; why, for the log
+        self._check_due = False  # a scheduled re-check is due (after the solve, if both)
         # merged keyframes (see the module): [0, _base) left iSAM2, their poses frozen
         self._base = 0
         self._base_prior: tuple[np.ndarray, np.ndarray] | None = None  # mean, tangent cov
@@ -410,17 +409,23 @@ class OnlinePoseGraph:
 
     @property
     def resolve_due(self) -> bool:
-        """Whether a deferred batch solve waits for :meth:`resolve` (see the module)."""
-        return self._due
+        """Whether deferred work (a batch solve, a scheduled re-check) waits for
+        :meth:`resolve` (see the module)."""
+        return self._due or self._check_due
 
     def resolve(self) -> bool:
-        """Run the deferred batch solve, if one is due; returns whether one ran."""
-        if not self._due:
+        """Run the deferred work, in the order it would have run at once: the batch solve,
+        then the re-check; returns whether anything ran."""
+        if not self.resolve_due:
             return False
-        why, self._due, self._due_why = self._due_why, False, ""
-        if why:
-            log.info("online: %s", why)
-        self._bootstrap()
+        if self._due:
+            why, self._due, self._due_why = self._due_why, False, ""
+            if why:
+                log.info("online: %s", why)
+            self._bootstrap()
+        if self._check_due:
+            self._check_due = False
+            self._recheck()
         return True
 
     @contextlib.contextmanager
@@ -477,7 +482,7 @@ class OnlinePoseGraph:
             self._process(recheck=True)
         elif self._base > 0:
             self._warm_gate()
-        if not self._due:  # (else the due solve first: the next change runs both)
+        if not self.resolve_due:  # (else after the due work: the next keyframe runs both)
             self._maybe_merge()
         return k
 
@@ -772,8 +777,11 @@ class OnlinePoseGraph:
             why = f"{self._reject_streak} loops in a row rejected; batch re-solve of all loops"
             self._reject_streak = 0  # a re-solve that fails is not retried on every loop
             self._schedule(why)
-        if recheck and not self._due:  # (a re-solve re-decides the loops a check would test)
-            self._recheck()
+        if recheck:
+            if self.defer_solves:
+                self._check_due = True
+            else:
+                self._recheck()
 
     def _pending(self) -> list[LoopRecord]:
         """The pending loops in arrival order (the decided ones before the first pending
@@ -1153,6 +1161,7 @@ class OnlinePoseGraph:
         solve, held only by the weak anchor."""
         estimate = self.poses()[self._base:] if self._stamps else np.zeros((0, 4, 4))
         self._prior, self._due, self._due_why = None, False, ""  # (its bootstrap re-solves all)
+        self._check_due = False
         for rec in self._window_loops():  # merged keyframes keep their loops' verdicts
             if rec.status == LoopStatus.ACCEPTED or (
                     rec.status == LoopStatus.REJECTED and _retestable(rec.decision.reason)):

@@ -102,7 +102,7 @@ def test_worker_equals_the_stage_in_process(worker: SolverProcess, tmp_path: Pat
             want_kf.append(res.keyframe)
         else:
             ref.on_candidates(r.stamp_ns, r.candidates)
-        solves += ref.resolve()
+        solves += ref.resolve(r.kind)
     ref.relocalize()
     path = tmp_path / "graph.npz"
     batch: list[Reply] = []

@@ -144,14 +144,14 @@ def test_bootstrap_in_a_small_area_after_enough_loops(square):
 
 
 def _run_deferred(stamps, odom, cands, idle: bool):
-    """The online run with batch solves deferred: resolved after each call (``idle``, as the
-    pose-graph worker does after each reply) or only by the next change."""
+    """The online run with batch solves and re-checks deferred: resolved after each loop
+    (``idle``, as the pose-graph worker does after each candidate table's reply, not after
+    odometry) or only by the next keyframe."""
     og = OnlinePoseGraph(CFG)
     og.defer_solves = True
     solves, ci = 0, 0
     for i in range(len(stamps)):
         og.add_keyframe(stamps[i], odom[i])
-        solves += idle and og.resolve()
         while ci < len(cands) and cands[ci].query_index == i:
             og.add_loop(cands[ci])
             solves += idle and og.resolve()
@@ -176,7 +176,7 @@ def test_deferred_batch_solves_leave_the_query_and_decide_the_same(square):
     assert rec.status == LoopStatus.PENDING and og.state == "localizing"
     assert og.resolve() and not og.resolve_due and not og.resolve()  # ... solved here
     assert og.bootstrapped and rec.status != LoopStatus.PENDING
-    # resolved after every call or only by the next change: the same graph
+    # resolved after each loop or only by the next keyframe: the same graph on this drive
     idle, solves = _run_deferred(stamps, odom, cands, idle=True)
     lazy, _ = _run_deferred(stamps, odom, cands, idle=False)
     assert solves >= 1
