@@ -101,16 +101,6 @@ def _rigid_from_pairs(p: np.ndarray, g: np.ndarray, a: np.ndarray, b: np.ndarray
     return rot, mid_g - np.einsum("kij,kj->ki", rot, mid_p)
 
 
-def _rigid_lsq(p: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares 2-D rotation and translation with ``g ~ R p + t`` (Kabsch)."""
-    cp, cg = p.mean(0), g.mean(0)
-    h = (p - cp).T @ (g - cg)
-    yaw = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
-    c, s = math.cos(yaw), math.sin(yaw)
-    rot = np.array([[c, -s], [s, c]])
-    return rot, cg - rot @ cp
-
-
 def _heading_span(yaw: np.ndarray) -> float:
     """Smallest arc (rad) that holds every heading in ``yaw``."""
     if len(yaw) < 2:
@@ -251,21 +241,43 @@ def _best_fit(p: np.ndarray, yaw: np.ndarray, g: np.ndarray, tol: np.ndarray,
                    rot[:, None, 1, 0] * p[None, :, 0] + rot[:, None, 1, 1] * p[None, :, 1]], -1)
     res = np.linalg.norm(rp + t[:, None, :] - g[None], axis=2)
     scores = _msac(res, tol[None])
+    # refine the best hypotheses (least squares on their inliers), all at once: (R, m)
+    top = np.argsort(-scores, kind="stable")[:_REFINED]
+    masks = res[top] <= tol
+    n = masks.sum(1)
+    refit = _refits(p, g, masks)
+    variants = []  # per hypothesis: the refit, or the hypothesis itself when that is not tight
+    for res_v in (refit, res[top]):
+        inl = res_v <= tol
+        sq = np.where(inl, (res_v / tol) ** 2, 0.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            spread = sq.sum(1) / inl.sum(1)
+        variants.append((res_v, inl, _msac(res_v, tol[None]), inl.sum(1), spread))
     best: tuple[np.ndarray, float, np.ndarray] | None = None
-    # refine the best hypotheses (least squares on their inliers) until one is observable
-    for k in np.argsort(-scores, kind="stable")[:_REFINED]:
-        mask = res[k] <= tol
-        if mask.sum() < 2:
+    for k in range(len(top)):  # in score order, the first observable one that beats the best
+        if n[k] < 2:
             continue
-        r, tt = _rigid_lsq(p[mask], g[mask])
-        # the refit, or the hypothesis itself when the refit is not tight
-        for res_k in (np.linalg.norm(p @ r.T + tt - g, axis=1), res[k]):
-            inl = res_k <= tol
-            score = float(_msac(res_k, tol))
+        for res_v, inl, score_v, count, spread in variants:
+            score = float(score_v[k])
             if ((best is None or score > best[1])
-                    and inl.sum() >= cfg.consistency_min_loops
-                    and np.mean((res_k[inl] / tol[inl]) ** 2) <= tight
-                    and (not observable or _observable(p[inl], yaw[inl], cfg))):
-                best = (inl, score, res_k)
+                    and count[k] >= cfg.consistency_min_loops and spread[k] <= tight
+                    and (not observable or _observable(p[inl[k]], yaw[inl[k]], cfg))):
+                best = (inl[k], score, res_v[k])
                 break
     return best
+
+
+def _refits(p: np.ndarray, g: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """(R, m) residuals of the least-squares 2-D rigid fit ``g ~ R p + t`` (Kabsch) on each
+    row's masked points (rows of fewer than 2 give garbage: the caller skips them)."""
+    w = masks.astype(np.float64)
+    cnt = np.maximum(w.sum(1), 1.0)[:, None]
+    cp, cg = (w @ p) / cnt, (w @ g) / cnt
+    dp, dg = p[None] - cp[:, None], g[None] - cg[:, None]
+    h = np.einsum("rm,rmi,rmj->rij", w, dp, dg)
+    yaw = np.arctan2(h[:, 0, 1] - h[:, 1, 0], h[:, 0, 0] + h[:, 1, 1])
+    c, s = np.cos(yaw), np.sin(yaw)
+    t = cg - np.stack([c * cp[:, 0] - s * cp[:, 1], s * cp[:, 0] + c * cp[:, 1]], -1)
+    fit = np.stack([c[:, None] * p[None, :, 0] - s[:, None] * p[None, :, 1],
+                    s[:, None] * p[None, :, 0] + c[:, None] * p[None, :, 1]], -1)
+    return np.linalg.norm(fit + t[:, None] - g[None], axis=2)
