@@ -171,8 +171,8 @@ class Reply:
     """What one request did: everything the node publishes for it.
 
     Attributes:
-        seq: the request's number (0: the child's start, or a re-solve it ran between
-            requests, kind ``resolve``).
+        seq: the request's number (0: the child's start, or the deferred work it ran after
+            a request's reply, kind ``resolve``).
         kind: the request's kind (``start`` for request 0).
         error: what the request raised (nothing changed), else None.
         stamp_ns: the odometry stamp (odom), else -1.
@@ -285,6 +285,8 @@ def handle(stage: PoseGraphStage, seq: int, req: Request, max_poses: int = 0) ->
             out["message"] = (f"loaded graph {req.path}: {len(graph)} keyframes, "
                               f"{count_loops(graph.loops).accepted} accepted loops")
         elif req.kind == "save":
+            # due work first (the save would run it): the reply then carries its solution
+            changed = stage.resolve("save")
             stage.graph.save(req.path)
             out["message"] = (f"saved {len(stage.graph)} keyframes and "
                               f"{len(stage.graph.loops)} loops to {req.path}")
