@@ -410,8 +410,6 @@ def _settle(stage: PoseGraphStage, kind: str, max_poses: int) -> Reply | None:
     """After the reply to a request of ``kind``: the graph's deferred work
     (:meth:`PoseGraphStage.resolve`); its reply (seq 0, kind ``resolve``) carries the new
     solution or what it raised, None when nothing ran."""
-    if not stage.graph.resolve_due:
-        return None
     try:
         if not stage.resolve(kind):
             return None

@@ -331,7 +331,7 @@ class OnlinePoseGraph:
         #: batch solves wait for :meth:`resolve` (or the next change) instead of running in
         #: the call that asks for them (see the module)
         self.defer_solves = False
-        self._due, self._due_why = False, ""  # a batch solve is due; why, for the log
+        self._due: str | None = None  # a due batch solve: why, for the log ('' says nothing)
         self._check_due = False  # a scheduled re-check is due (after the solve, if both)
         # merged keyframes (see the module): [0, _base) left iSAM2, their poses frozen
         self._base = 0
@@ -411,15 +411,15 @@ class OnlinePoseGraph:
     def resolve_due(self) -> bool:
         """Whether deferred work (a batch solve, a scheduled re-check) waits for
         :meth:`resolve` (see the module)."""
-        return self._due or self._check_due
+        return self._due is not None or self._check_due
 
     def resolve(self) -> bool:
         """Run the deferred work, in the order it would have run at once: the batch solve,
         then the re-check; returns whether anything ran."""
         if not self.resolve_due:
             return False
-        if self._due:
-            why, self._due, self._due_why = self._due_why, False, ""
+        if self._due is not None:
+            why, self._due = self._due, None
             if why:
                 log.info("online: %s", why)
             self._bootstrap()
@@ -440,7 +440,7 @@ class OnlinePoseGraph:
 
     def _schedule(self, why: str = "") -> None:
         """A batch solve is needed: now, or with :attr:`defer_solves` at :meth:`resolve`."""
-        self._due, self._due_why = True, why
+        self._due = why
         if not self.defer_solves:
             self.resolve()
 
@@ -1160,8 +1160,8 @@ class OnlinePoseGraph:
         again in batch from all of them. The current estimate stays as the start of that
         solve, held only by the weak anchor."""
         estimate = self.poses()[self._base:] if self._stamps else np.zeros((0, 4, 4))
-        self._prior, self._due, self._due_why = None, False, ""  # (its bootstrap re-solves all)
-        self._check_due = False
+        # (its bootstrap re-solves everything: nothing stays due)
+        self._prior, self._due, self._check_due = None, None, False
         for rec in self._window_loops():  # merged keyframes keep their loops' verdicts
             if rec.status == LoopStatus.ACCEPTED or (
                     rec.status == LoopStatus.REJECTED and _retestable(rec.decision.reason)):
@@ -1229,9 +1229,10 @@ class OnlinePoseGraph:
         self.resolve()
         self._process()
         window = self._window_loops()
-        if self._due or any(r.status == LoopStatus.REJECTED and _retestable(r.decision.reason)
-                            for r in window):
-            self._due = False  # (the solve below is the one due)
+        if self._due is not None or any(
+                r.status == LoopStatus.REJECTED and _retestable(r.decision.reason)
+                for r in window):
+            self._due = None  # (the solve below is the one due)
             self._bootstrap()
         if self._bootstrapped and self.cfg.online_max_checks:
             for _ in range(math.ceil(len(window) / self.cfg.online_max_checks)):
