@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
 
-.PHONY: venv demo test lint typecheck bench clean
+.PHONY: venv demo test lint typecheck bench matrix clean
 
 venv: $(STAMP)
 
@@ -36,6 +36,9 @@ test: $(STAMP) lint typecheck
 
 bench: $(STAMP)
 	$(PY) -m bench.run --out bench/results.json
+
+matrix: $(STAMP)
+	$(PY) -m bench.bench_matrix --out out/matrix
 
 clean:
 	rm -rf $(VENV) build *.egg-info

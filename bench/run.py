@@ -36,10 +36,11 @@ BENCHMARKS: dict[str, str] = {
     "longdrive": "bench.bench_longdrive:run",
     "db_million": "bench.bench_db_million:run",
     "import": "bench.bench_import:run",
+    "matrix": "bench.bench_matrix:run",
 }
 
 #: entries that take tens of minutes: run only when named in ``--only``.
-OPT_IN: frozenset[str] = frozenset({"longdrive", "db_million"})
+OPT_IN: frozenset[str] = frozenset({"longdrive", "db_million", "matrix"})
 
 
 def timeit(fn: Callable[[], Any], repeat: int = 20, warmup: int = 2) -> dict[str, float]:

@@ -34,7 +34,7 @@
       input_height: 32  # Network input height, pixels: the rows spanning input_band_deg. [>= 8, <= 2048]
       input_width: 128  # Network input width, pixels: the columns spanning the camera's horizontal FoV. [>= 8, <= 8192]
       input_band_deg: [22.5, -22.5]  # Elevation band (top, bottom) of the network input in the camera frame, degrees; rows the LiDAR does not see are invalid. A trained model's own band replaces it.
-      weights: ''  # Model directory (safetensors + JSON) or a shipped model: lc2-light (default, '') or lc2-light-any (any LiDAR, docs/generalisation.md).
+      weights: ''  # Model directory (safetensors + JSON), a shipped model (lc2-light, lc2-light-any), or '' / auto: the shipped one that fits sensor.* and camera.*.
       inference: auto  # Inference path: auto, eager, bf16 or onnx. [one of auto|eager|bf16|onnx]
       device: auto  # auto (CUDA when present), cpu or cuda. [one of auto|cpu|cuda]
       threads: 0  # CPU threads for torch; 0 = torch's default. [>= 0, <= 1024]

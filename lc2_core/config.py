@@ -137,8 +137,9 @@ class ModelConfig:
     input_band_deg: list[float] = _p(
         [22.5, -22.5], "Elevation band (top, bottom) of the network input in the camera frame, "
         "degrees; rows the LiDAR does not see are invalid. A trained model's own band replaces it.")
-    weights: str = _p("", "Model directory (safetensors + JSON) or a shipped model: lc2-light "
-                      "(default, '') or lc2-light-any (any LiDAR, docs/generalisation.md).")
+    weights: str = _p("", "Model directory (safetensors + JSON), a shipped model (lc2-light, "
+                      "lc2-light-any), or '' / auto: the shipped one that fits sensor.* and "
+                      "camera.*.")
     inference: str = _p("auto", "Inference path: auto, eager, bf16 or onnx.",
                         choices=("auto", "eager", "bf16", "onnx"))
     device: str = _p("auto", "auto (CUDA when present), cpu or cuda.",

@@ -668,13 +668,15 @@ def run_offline(source: BagInput | SessionInput, cfg: Config, out: str | Path | 
     """
     from tqdm import tqdm
 
-    pipe = OfflinePipeline(cfg, model, database)
-    if isinstance(source, SessionInput):
-        lidar = source.dataset.lidar
-        if (lidar.beams, lidar.columns) != (pipe.range.lidar.beams, pipe.range.lidar.columns):
+    from lc2_core.sensors import lidar_from_config
+
+    if isinstance(source, SessionInput):  # before the stages load a model for the sensor
+        lidar, own = source.dataset.lidar, lidar_from_config(cfg.sensor)
+        if (lidar.beams, lidar.columns) != (own.beams, own.columns):
             raise OfflineError(f"{source.path} was recorded with {lidar.name} ({lidar.beams} x "
-                               f"{lidar.columns}); the config's sensor is {pipe.range.lidar.name}"
-                               f" ({pipe.range.lidar.beams} x {pipe.range.lidar.columns})")
+                               f"{lidar.columns}); the config's sensor is {own.name}"
+                               f" ({own.beams} x {own.columns})")
+    pipe = OfflinePipeline(cfg, model, database)
     if initial_pose is not None:
         pipe.initial_pose(0, *initial_pose)
     for event in tqdm(source.events(cfg.nodes.camera_queries), desc="lc2 offline",

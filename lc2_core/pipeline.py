@@ -242,7 +242,8 @@ class EncoderStage:
             LiDAR whose range images arrive) and ``camera`` (the database camera, whose view
             of the scan the range encoder sees: :mod:`lc2_core.frame`).
         model: an already loaded :class:`~lc2_core.model.LC2Model`; loaded from
-            ``model.weights`` (or the shipped model) when ``None``.
+            ``model.weights`` (by default the shipped model that fits ``sensor`` and
+            ``camera``: :mod:`lc2_core.model.select`) when ``None``.
 
     Raises:
         ModelError: the model cannot be loaded (missing directory, bad checksum ...).
@@ -252,9 +253,10 @@ class EncoderStage:
         from lc2_core.model import load_model
 
         self._cfg = cfg
-        self.model = model if model is not None else load_model(cfg.model.weights, cfg.model)
         self.lidar = lidar_from_config(cfg.sensor)
         self.camera = camera_from_config(cfg.camera)
+        self.model = model if model is not None else load_model(
+            cfg.model.weights, cfg.model, self.lidar, self.camera)
 
     def warmup(self) -> None:
         """Encode blank inputs of the batch shapes the stage uses (a range query's crops,
@@ -308,9 +310,10 @@ def registration_yaw_priors(cfg: Config) -> list[float]:
 
 
 def database_encoder_info(cfg: Config) -> EncoderInfo:
-    """Identity of the disparity encoder of the configured model (``model.weights`` or the
-    shipped one), read from its ``config.json`` without loading the weights: the database
-    must have been built by it, since the queries come from its paired range encoder.
+    """Identity of the disparity encoder of the configured model (``model.weights``, by
+    default the shipped one that fits ``sensor`` and ``camera``), read from its
+    ``config.json`` without loading the weights: the database must have been built by it,
+    since the queries come from its paired range encoder.
 
     Raises:
         ModelError: the model directory or its config cannot be read.
@@ -318,7 +321,8 @@ def database_encoder_info(cfg: Config) -> EncoderInfo:
     from lc2_core.database import EncoderInfo
     from lc2_core.model import ModelError, model_path, read_model_config
 
-    directory = model_path(cfg.model.weights)
+    directory = model_path(cfg.model.weights, lidar_from_config(cfg.sensor),
+                           camera_from_config(cfg.camera))
     meta = read_model_config(directory)
     try:
         enc = meta["encoders"]["disparity"]

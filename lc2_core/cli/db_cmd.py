@@ -117,11 +117,15 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser], name: s
     p.set_defaults(func=run)
 
 
-def _model(args: argparse.Namespace, cfg: Any) -> Any:
+def _model(args: argparse.Namespace, cfg: Any, camera: Any = None) -> Any:
+    """``--model``, else ``model.weights`` for the configured LiDAR and ``camera`` (default
+    ``camera.*``)."""
+    from lc2_core.frame import camera_from_config
     from lc2_core.model import load_model
+    from lc2_core.sensors import lidar_from_config
 
-    path = args.model or (Path(cfg.model.weights) if cfg.model.weights else None)
-    return load_model(path, cfg.model)
+    return load_model(args.model or cfg.model.weights, cfg.model, lidar_from_config(cfg.sensor),
+                      camera if camera is not None else camera_from_config(cfg.camera))
 
 
 def _plugin(args: argparse.Namespace, cfg: Any) -> Any:
@@ -183,10 +187,10 @@ def _summary(db: Any) -> str:
 
 
 def _build(args: argparse.Namespace, cfg: Any, append: bool) -> int:
-    from lc2_core.database.build import append_source, build_database
+    from lc2_core.database.build import append_source, build_database, source_camera
 
-    model = _model(args, cfg)
     source = _source(args, cfg)
+    model = _model(args, cfg, source_camera(source, cfg))
     if source.origin is None and args.origin is not None:
         source.origin = args.origin
     plugin = _plugin(args, cfg)

@@ -85,8 +85,8 @@ def run_recall(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(cfg.model.threads)
-    model = load_model(args.model or (cfg.model.weights or None), cfg.model)
     ds = open_dataset(args.data)
+    model = load_model(args.model or cfg.model.weights, cfg.model, ds.lidar, ds.camera)
     thresholds = sorted({*cfg.eval.thresholds_m, args.threshold})
     plots = args.plots or args.json.parent
     bench = run_benchmark(ds, model, args.db_session, args.query_session,

@@ -105,7 +105,7 @@ def run_loops(args: argparse.Namespace) -> int:
     else:
         from lc2_core.model import load_model
 
-        model = load_model(args.model or (cfg.model.weights or None), cfg.model)
+        model = load_model(args.model or cfg.model.weights, cfg.model, ds.lidar, ds.camera)
         cands = model_candidates(ds, model, args.session, args.db_session,
                                  top_k=cfg.pose_graph.loop_top_k, crops=cfg.retrieval.query_crops,
                                  jitter_deg=cfg.retrieval.query_jitter_deg)

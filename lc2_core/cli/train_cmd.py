@@ -20,8 +20,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser], name: s
                    help="model directory (model.safetensors, config.json, metrics.jsonl, "
                    "checkpoint/)")
     p.add_argument("--finetune", action="store_true",
-                   help="start from --model (default: the shipped model) instead of random "
-                   "weights; its architecture, input size and band are kept")
+                   help="start from --model (default: model.weights, by default the shipped "
+                   "model that fits the data's LiDAR and camera) instead of random weights; its "
+                   "architecture, input size and band are kept")
     p.add_argument("--model", type=Path, help="with --finetune: the model to start from")
     p.add_argument("--resume", action="store_true",
                    help="continue from OUT/checkpoint after its last finished epoch")
@@ -62,10 +63,12 @@ def run(args: argparse.Namespace) -> int:
     if args.model is not None and not args.finetune:
         raise ConfigError("--model is only used with --finetune")
     if args.finetune:
+        from lc2_core.dataset import open_dataset
         from lc2_core.model import load_model
         from lc2_core.train.trainer import finetune_config
 
-        start = load_model(args.model)
+        ds = open_dataset(args.data)
+        start = load_model(args.model or cfg.model.weights, None, ds.lidar, ds.camera)
         cfg = finetune_config(cfg, start)
     res = train(args.data, cfg, args.out, resume=args.resume, progress=not args.quiet,
                 command=command, start=start)

@@ -9,6 +9,7 @@ with what the row ran on (sensor, beams, town seed, route) read from the dataset
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ class MatrixRow:
             from the simulator.
         db_session, query_session: the sessions.
         top1, top1pct: 3D-2D recall@1 and @1 % at ``threshold_m``; n_queries: queries.
+        model: the name of the model that ran it.
     """
 
     dataset: str
@@ -49,6 +51,7 @@ class MatrixRow:
     top1: float
     top1pct: float
     n_queries: int
+    model: str
 
 
 def _provenance(ds: Dataset) -> tuple[int, str]:
@@ -63,7 +66,8 @@ def _provenance(ds: Dataset) -> tuple[int, str]:
     return int(sim.get("seed", -1)), route
 
 
-def run_matrix(datasets: list[Dataset], model: LC2Model, *, db_session: str = "",
+def run_matrix(datasets: list[Dataset], model: LC2Model | Callable[[Dataset], LC2Model], *,
+               db_session: str = "",
                query_sessions: list[str] | None = None, threshold_m: float = 25.0,
                crops: int = 2, jitter_deg: float = 0.0, batch_size: int = 32,
                progress: bool = True) -> list[MatrixRow]:
@@ -71,7 +75,8 @@ def run_matrix(datasets: list[Dataset], model: LC2Model, *, db_session: str = ""
 
     Args:
         datasets: opened dataset folders.
-        model: the encoders.
+        model: the encoders, or a function giving each dataset its own (``model.weights:
+            auto`` picks per LiDAR and camera: :mod:`lc2_core.model.select`).
         db_session: database session; '' = each dataset's own ``database_session``.
         query_sessions: query sessions; None = every other session of each dataset.
         threshold_m: ground-truth radius.
@@ -90,8 +95,9 @@ def run_matrix(datasets: list[Dataset], model: LC2Model, *, db_session: str = ""
         if not queries:
             raise EvaluationError(f"{ds.path}: no query session besides the database {db!r}")
         seed, route = _provenance(ds)
+        encoders = model if isinstance(model, LC2Model) else model(ds)
         for q in queries:
-            bench = run_benchmark(ds, model, db, q, thresholds_m=[threshold_m],
+            bench = run_benchmark(ds, encoders, db, q, thresholds_m=[threshold_m],
                                   batch_size=batch_size, crops=crops, jitter_deg=jitter_deg,
                                   scancontext=False, progress=progress)
             res = bench.results[float(threshold_m)]["3D-2D"]
@@ -99,31 +105,40 @@ def run_matrix(datasets: list[Dataset], model: LC2Model, *, db_session: str = ""
                                   (round(ds.lidar.fov_up_deg, 2),
                                    round(ds.lidar.fov_down_deg, 2)),
                                   seed, route, db, q, float(threshold_m), res.top1,
-                                  res.top1pct, res.n_queries))
+                                  res.top1pct, res.n_queries, encoders.name))
     return rows
 
 
-def matrix_json(rows: list[MatrixRow], model: LC2Model) -> dict[str, Any]:
-    """The JSON document: the model's name and encoder digests, then the rows."""
-    return {"model": model.name,
-            "model_sha256": {m: model.encoder(m).weights_sha256[:16]
-                             for m in ("range", "disparity")},
+def _label(models: Sequence[LC2Model]) -> str:
+    return " + ".join(m.name for m in models)
+
+
+def matrix_json(rows: list[MatrixRow], models: Sequence[LC2Model]) -> dict[str, Any]:
+    """The JSON document: the models' names and encoder digests, then the rows (each names
+    its model)."""
+    prefix = len(models) > 1
+    return {"model": _label(models),
+            "model_sha256": {(f"{m.name} {e}" if prefix else e): m.encoder(e).weights_sha256[:16]
+                             for m in models for e in ("range", "disparity")},
             "rows": [asdict(r) for r in rows]}
 
 
-def matrix_markdown(rows: list[MatrixRow], model: LC2Model) -> str:
-    """The matrix as a Markdown table, naming the model it ran."""
-    sha = model.range_encoder.weights_sha256[:12]
-    lines = [f"3D-2D at {rows[0].threshold_m:g} m, model `{model.name}` (range encoder "
-             f"{sha}...)", "",
+def matrix_markdown(rows: list[MatrixRow], models: Sequence[LC2Model]) -> str:
+    """The matrix as a Markdown table, naming the models it ran (a column per row when
+    there are several)."""
+    shas = ", ".join(f"{m.name} {m.range_encoder.weights_sha256[:12]}..." for m in models)
+    several = len(models) > 1
+    lines = [f"3D-2D at {rows[0].threshold_m:g} m, model `{_label(models)}` (range encoder "
+             f"{shas})", "",
              "| dataset | LiDAR | beams | vertical FoV | town seed | route | database -> "
-             "queries | top-1 | top-1 % | queries |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "queries |" + (" model |" if several else "") + " top-1 | top-1 % | queries |",
+             "|---|---|---|---|---|---|---|" + ("---|" if several else "") + "---|---|---|"]
     for r in rows:
         lines.append(f"| {r.dataset} | {r.sensor} | {r.beams} | {r.fov_deg[0]:+.1f} / "
                      f"{r.fov_deg[1]:+.1f} | {r.seed if r.seed >= 0 else '-'} | {r.route} | "
-                     f"{r.db_session} -> {r.query_session} | {r.top1:.3f} | {r.top1pct:.3f} "
-                     f"| {r.n_queries} |")
+                     f"{r.db_session} -> {r.query_session} | "
+                     + (f"{r.model} | " if several else "")
+                     + f"{r.top1:.3f} | {r.top1pct:.3f} | {r.n_queries} |")
     return "\n".join(lines) + "\n"
 
 

@@ -27,9 +27,12 @@ import safetensors.torch
 import torch
 
 from lc2_core.config import DepthConfig, ModelConfig
+from lc2_core.dataset import CameraModel
 from lc2_core.io import atomic_open, atomic_write_json
 from lc2_core.model.encoder import LC2Model, build_model, pick_device
 from lc2_core.model.errors import ModelError
+from lc2_core.model.select import LIDAR_ROWS_MODEL, auto_model, is_auto
+from lc2_core.sensors import LidarModel
 
 __all__ = ["ARCH_KEYS", "FORMAT", "PACKAGED", "VERSION", "WEIGHTS_FILE", "default_model_path",
            "load_model", "model_path", "model_state", "read_model_config", "save_model"]
@@ -51,12 +54,24 @@ def default_model_path() -> Path:
     return PACKAGED / "lc2-light"
 
 
-def model_path(weights: str | Path | None) -> Path:
-    """Where ``model.weights`` points: '' / None = :func:`default_model_path`; the name of a
-    shipped model (``lc2-light``, ``lc2-light-any``) = its package directory, unless a
-    directory of that name exists here; anything else = that directory."""
-    if not weights:
+def model_path(weights: str | Path | None, lidar: LidarModel | None = None,
+               camera: CameraModel | None = None) -> Path:
+    """Where ``model.weights`` points.
+
+    * '' / ``auto``: the shipped model that fits the rig (``lidar`` and ``camera``,
+      :func:`lc2_core.model.select.auto_model`); without a rig, :func:`default_model_path`.
+    * ``None``: :func:`default_model_path`.
+    * The name of a shipped model (``lc2-light``, ``lc2-light-any``): its package
+      directory, unless a directory of that name exists here.
+    * Anything else: that directory.
+    """
+    if weights is None:
         return default_model_path()
+    if is_auto(str(weights)):
+        if lidar is None or camera is None:
+            return default_model_path()
+        rows = read_model_config(PACKAGED / LIDAR_ROWS_MODEL).get("disparity_rows", (0.0, 1.0))
+        weights = auto_model(lidar, camera, (float(rows[0]), float(rows[1])))
     path = Path(weights)
     if not path.exists() and len(path.parts) == 1 and (PACKAGED / path.name).is_dir():
         return PACKAGED / path.name
@@ -126,14 +141,16 @@ def read_model_config(directory: str | Path) -> dict[str, Any]:
     return meta
 
 
-def load_model(directory: str | Path | None = None, cfg: ModelConfig | None = None) -> LC2Model:
+def load_model(directory: str | Path | None = None, cfg: ModelConfig | None = None,
+               lidar: LidarModel | None = None, camera: CameraModel | None = None) -> LC2Model:
     """Load a model directory written by :func:`save_model`.
 
     Args:
-        directory: the model directory, or a shipped model's name (:func:`model_path`);
-            ``None`` = :func:`default_model_path`.
+        directory: the model directory, a shipped model's name, or '' / ``auto``
+            (:func:`model_path`); ``None`` = :func:`default_model_path`.
         cfg: run-time choices (``inference``, ``device``, ``threads``) are taken from it; the
             architecture always comes from the saved config.
+        lidar, camera: the rig, for '' / ``auto``.
 
     Returns:
         The model in eval mode.
@@ -142,7 +159,7 @@ def load_model(directory: str | Path | None = None, cfg: ModelConfig | None = No
         ModelError: not a directory, missing/foreign config, a weight file that is not
             safetensors, a checksum mismatch, or weights that do not fit the architecture.
     """
-    directory = model_path(directory)
+    directory = model_path(directory, lidar, camera)
     if not directory.is_dir():
         if directory.is_file():
             raise ModelError(f"{directory} is a file; a model is a directory holding "

@@ -37,7 +37,7 @@ def test_matrix_rows_and_table(town_and_model: tuple[Path, Path]) -> None:
     r = rows[0]
     assert (r.sensor, r.beams, r.route, r.seed) == ("tiny16", 16, "recorded", -1)
     assert r.n_queries == 24 and 0.0 <= r.top1 <= r.top1pct <= 1.0
-    table = matrix_markdown(rows, model)
+    table = matrix_markdown(rows, [model])
     assert "| tiny | tiny16 | 16 | +16.0 / -16.0 |" in table
     with pytest.raises(EvaluationError, match="no query session"):
         run_matrix([open_dataset(town)], model, db_session="day2",
@@ -69,3 +69,25 @@ def test_provenance_of_a_simulated_curvy_town(town_and_model: tuple[Path, Path])
     assert _provenance(ds) == (9, "curvy")
     ds.info = {"generator": {"sim": {"seed": 4, "trajectory_file": "/x/kitti00.txt"}}}
     assert _provenance(ds) == (4, "kitti00.txt")
+
+
+def test_matrix_rows_name_their_model_when_each_dataset_has_its_own(
+        town_and_model: tuple[Path, Path]) -> None:
+    # model.weights auto gives each dataset the shipped model that fits its rig
+    from lc2_core.evaluation.matrix import matrix_json
+    from lc2_core.model import build_model, load_model
+
+    town, model_dir = town_and_model
+    trained = load_model(model_dir)
+    other = build_model(TINY.model, name="untrained")
+    ds = open_dataset(town)
+    given = iter([trained, other])
+    rows = run_matrix([ds, ds], lambda _ds: next(given), db_session="day2",
+                      query_sessions=["night"], progress=False)
+    assert [r.model for r in rows] == [trained.name, "untrained"]
+    doc = matrix_json(rows, [trained, other])
+    assert doc["model"] == f"{trained.name} + untrained"
+    assert set(doc["model_sha256"]) == {f"{m} {e}" for m in (trained.name, "untrained")
+                                        for e in ("range", "disparity")}
+    table = matrix_markdown(rows, [trained, other])
+    assert "| model | top-1 |" in table and "| untrained | " in table
