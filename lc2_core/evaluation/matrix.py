@@ -124,7 +124,7 @@ def matrix_json(rows: list[MatrixRow], models: Sequence[LC2Model]) -> dict[str, 
 
 
 def matrix_markdown(rows: list[MatrixRow], models: Sequence[LC2Model]) -> str:
-    """The matrix as a Markdown table, naming the models it ran (a column per row when
+    """The matrix as a Markdown table, naming the models it ran (with a model column when
     there are several)."""
     shas = ", ".join(f"{m.name} {m.range_encoder.weights_sha256[:12]}..." for m in models)
     several = len(models) > 1
