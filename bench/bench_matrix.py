@@ -5,7 +5,9 @@ with every LiDAR preset that robots carry here, a custom 32-beam table and a non
 route, then runs ``lc2 eval matrix`` on them with ``model.weights`` as configured (by
 default ``auto``: each dataset gets the shipped model that fits its LiDAR and camera). The
 towns are kept under ``OUT/towns`` and reused; the rows go to ``OUT/matrix.{json,md,png}``.
-The README's matrix table is ``OUT/matrix.md``.
+The README's matrix table is ``OUT/matrix.md``. Inference is eager fp32: ``auto`` picks a
+path by timing, and a bf16 path's descriptors (within ``model.tolerance``) can move a
+borderline query, so a loaded machine would change the numbers.
 
     python -m bench.bench_matrix [--out out/matrix] [--model M]    # about 10 min on 2 vCPUs
 """
@@ -99,8 +101,10 @@ def run(out: Path = Path("out/matrix"), model: str = "") -> dict[str, Any]:
     from lc2_core.cli.main import main as lc2
 
     datasets = simulate_towns(out / "towns")
+    config = out / "eval.yaml"
+    atomic_write_text(config, json.dumps({"model": {"inference": "eager"}}))
     argv = ["eval", "matrix", "--data", *map(str, datasets), "--query-sessions", "night",
-            "--json", str(out / "matrix.json"), "--quiet"]
+            "--json", str(out / "matrix.json"), "--config", str(config), "--quiet"]
     if model:
         argv += ["--model", model]
     if lc2(argv) != 0:

@@ -9,9 +9,12 @@
 # recall. Phase 1 runs with a per-step cosine decay of the learning rate to 5 %
 # (phase1_lr_final): the constant 1e-3 of the first recipe plateaued after 4 epochs and
 # drifted; with the decay, more epochs helped up to 64 on the version-1 input. The
-# version-2 model (camera-defined input frame) ran 48 epochs on one torch thread: on 2
-# cores shared with other jobs, two threads spun against each other (2 s per step against
-# 1 s). Keys not given here keep their defaults (config/lc2.yaml, model and train).
+# version-2 model (camera-defined input frame, lc2_core/models/lc2-light-any/) runs this
+# recipe's 48 epochs on one torch thread (on 2 shared cores two threads spun against each
+# other), then two 24-epoch fine-tunes of itself at 3e-4, each with its own cosine decay:
+#   lc2 train --finetune --model out/lc2-light-any-48 --config config/train_light.yaml --data out/train_town_128 --out out/lc2-light-any-72 --set train.phase1_epochs=24 --set train.phase1_lr=0.0003
+#   (and again from -72 to -96; its config.json records every stage)
+# Keys not given here keep their defaults (config/lc2.yaml, model and train).
 model:
   variant: light
   input_height: 32
