@@ -109,13 +109,11 @@ def cached_database(cfg: Config, dataset: Path, session: str, cache_dir: str | P
     """
     from lc2_core.database.build import build_database
     from lc2_core.database.sources import DatasetSource
-    from lc2_core.frame import camera_from_config
-    from lc2_core.model import load_model, model_path, read_model_config
+    from lc2_core.model import load_model, read_model_config
+    from lc2_core.pipeline import configured_model_path
     from lc2_core.registration import STRUCTURE_KEYS
-    from lc2_core.sensors import lidar_from_config
 
-    model_dir = model_path(cfg.model.weights, lidar_from_config(cfg.sensor),
-                           camera_from_config(cfg.camera))
+    model_dir = configured_model_path(cfg)
     meta = read_model_config(model_dir)
     key = cache_key({"dataset": dataset.name, "session": session,
                      "weights": meta.get("weights_sha256"),

@@ -66,6 +66,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -86,8 +87,9 @@ if TYPE_CHECKING:
     from lc2_core.registration import Registration
 
 __all__ = ["EncoderStage", "LoopResult", "OdomResult", "PoseGraphStage", "PositionPrior",
-           "RangeImageResult", "RangeImageStage", "RetrievalStage", "database_encoder_info",
-           "prior_radius", "registration_yaw_priors", "ros_pose_covariance"]
+           "RangeImageResult", "RangeImageStage", "RetrievalStage", "configured_model_path",
+           "database_encoder_info", "prior_radius", "registration_yaw_priors",
+           "ros_pose_covariance"]
 
 
 @dataclass(frozen=True)
@@ -255,8 +257,8 @@ class EncoderStage:
         self._cfg = cfg
         self.lidar = lidar_from_config(cfg.sensor)
         self.camera = camera_from_config(cfg.camera)
-        self.model = model if model is not None else load_model(
-            cfg.model.weights, cfg.model, self.lidar, self.camera)
+        self.model = model if model is not None else load_model(configured_model_path(cfg),
+                                                                cfg.model)
 
     def warmup(self) -> None:
         """Encode blank inputs of the batch shapes the stage uses (a range query's crops,
@@ -309,6 +311,16 @@ def registration_yaw_priors(cfg: Config) -> list[float]:
     return [math.radians(a) for a in crop_offsets_deg(cfg.retrieval.query_crops)]
 
 
+def configured_model_path(cfg: Config) -> Path:
+    """The model directory of ``model.weights`` for the configured rig (``sensor`` and
+    ``camera``; '' / ``auto``: :mod:`lc2_core.model.select`). The encoder stage loads it,
+    and a database queried by this configuration must have been built by it."""
+    from lc2_core.model import model_path
+
+    return model_path(cfg.model.weights, lidar_from_config(cfg.sensor),
+                      camera_from_config(cfg.camera))
+
+
 def database_encoder_info(cfg: Config) -> EncoderInfo:
     """Identity of the disparity encoder of the configured model (``model.weights``, by
     default the shipped one that fits ``sensor`` and ``camera``), read from its
@@ -319,10 +331,9 @@ def database_encoder_info(cfg: Config) -> EncoderInfo:
         ModelError: the model directory or its config cannot be read.
     """
     from lc2_core.database import EncoderInfo
-    from lc2_core.model import ModelError, model_path, read_model_config
+    from lc2_core.model import ModelError, read_model_config
 
-    directory = model_path(cfg.model.weights, lidar_from_config(cfg.sensor),
-                           camera_from_config(cfg.camera))
+    directory = configured_model_path(cfg)
     meta = read_model_config(directory)
     try:
         enc = meta["encoders"]["disparity"]

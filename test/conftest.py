@@ -62,16 +62,14 @@ def _self_database(dataset: Path, session: str, cfg, out: Path) -> Path:
 
     from lc2_core.database import EncoderInfo, PartData, create_database
     from lc2_core.dataset import open_dataset
-    from lc2_core.frame import camera_from_config
     from lc2_core.model import load_model
+    from lc2_core.pipeline import configured_model_path
     from lc2_core.registration import stored_structure
-    from lc2_core.sensors import lidar_from_config
 
     ds = open_dataset(dataset)
     s = ds.session(session)
     # the model the pipeline will load for this config (model.weights, by default auto)
-    model = load_model(cfg.model.weights, cfg.model, lidar_from_config(cfg.sensor),
-                       camera_from_config(cfg.camera))
+    model = load_model(configured_model_path(cfg), cfg.model)
     rot = ds.camera.T_lidar_camera[:3, :3]
     structure = np.stack([stored_structure(np.asarray(d, np.float32), ds.camera.K,
                                            cfg.registration, rot) for d in s.disparity])

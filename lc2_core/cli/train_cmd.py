@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config, overrides=parse_overrides(args.set))
     command = "lc2 " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    start = None
+    start, data = None, args.data
     if args.model is not None and not args.finetune:
         raise ConfigError("--model is only used with --finetune")
     if args.finetune:
@@ -67,10 +67,10 @@ def run(args: argparse.Namespace) -> int:
         from lc2_core.model import load_model
         from lc2_core.train.trainer import finetune_config
 
-        ds = open_dataset(args.data)
-        start = load_model(args.model or cfg.model.weights, None, ds.lidar, ds.camera)
+        data = open_dataset(args.data)  # its rig picks the auto start; train reads it too
+        start = load_model(args.model or cfg.model.weights, None, data.lidar, data.camera)
         cfg = finetune_config(cfg, start)
-    res = train(args.data, cfg, args.out, resume=args.resume, progress=not args.quiet,
+    res = train(data, cfg, args.out, resume=args.resume, progress=not args.quiet,
                 command=command, start=start)
     print(f"lc2 train: model written to {res.out_dir} in {res.seconds:.0f} s; "
           + ", ".join(f"{k} {v:.4f}" for k, v in res.final.items()))
