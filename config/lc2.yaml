@@ -104,6 +104,7 @@
       consistency_min_turn_deg: 30.0  # Consistency gate: the agreeing loops' keyframes' odometry headings must span this, degrees (the robot turned). [>= 0.0, <= 180.0]
       consistency_ambiguity: 0.25  # Consistency gate: a window whose left-out loops make a second fit with this fraction of the best fit's loops is ambiguous (all refused). [> 0.0, <= 1.0]
       consistency_nfa: 0.01  # Consistency gate: a fit counts only when random geotags would agree as closely less often than this (number of false alarms). [> 0.0]
+      consistency_cross_track: true  # Consistency gate: on a straight street, loops that agree across it constrain the position across it only, once other loops fix the map frame.
       lost_after_loops: 10  # Localization state: lost once this many judged loops in a row (after the last accepted one) disagree with the solution. [>= 1, <= 100000]
       max_loops_per_keyframe: 20  # Loop candidates kept per keyframe; more are dropped (counted as loops_per_keyframe), so a flood cannot grow the graph without bound. [>= 1, <= 100000]
       online_check_every: 10  # Online: rerun the rejection every this many keyframes (and whenever loops are pending). [>= 1]

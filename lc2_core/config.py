@@ -305,6 +305,9 @@ class PoseGraphConfig:
     consistency_nfa: float = _p(0.01, "Consistency gate: a fit counts only when random "
                                 "geotags would agree as closely less often than this (number "
                                 "of false alarms).", gt=0.0)
+    consistency_cross_track: bool = _p(True, "Consistency gate: on a straight street, loops "
+                                       "that agree across it constrain the position across "
+                                       "it only, once other loops fix the map frame.")
     lost_after_loops: int = _p(10, "Localization state: lost once this many judged loops in "
                                "a row (after the last accepted one) disagree with the "
                                "solution.", ge=1, le=100000)

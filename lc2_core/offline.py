@@ -88,7 +88,7 @@ log = logging.getLogger(__name__)
 
 #: Columns of ``loops.csv``.
 LOOP_FIELDS = ("query_stamp", "keyframe", "db_index", "rank", "distance", "x", "y", "z", "yaw",
-               "status", "reason", "d2", "info_norm", "tau", "weight")
+               "status", "reason", "d2", "info_norm", "tau", "weight", "street_yaw")
 
 
 # ------------------------------------------------------------------------------ events
@@ -608,7 +608,8 @@ def write_loops(path: str | Path, loops: Sequence[LoopRecord]) -> None:
         c, d = r.candidate, r.decision
         w.writerow([repr(float(c.query_stamp)), r.keyframe, c.db_index, c.rank, _f(c.distance),
                     _f(c.x), _f(c.y), _f(c.z), _f(c.yaw), LoopStatus(r.status).name.lower(),
-                    d.reason, _f(d.d2), _f(d.info_norm), _f(d.tau), _f(d.weight)])
+                    d.reason, _f(d.d2), _f(d.info_norm), _f(d.tau), _f(d.weight),
+                    _f(d.street_yaw)])
     atomic_write_text(path, buf.getvalue())
 
 

@@ -4,8 +4,10 @@
 against the ground truth (``gt.tum``) when there is one:
 
 * loops: candidates, accepted and rejected (by reason); a loop is *true* when the ground
-  truth of its keyframe lies within ``demo.loop_true_m`` of the matched geotag; precision =
-  true accepted / accepted, and the same for the best (rank-0) candidates before rejection.
+  truth of its keyframe lies within ``demo.loop_true_m`` of the matched geotag (a
+  cross-track loop, which constrains the position across its street only: within that
+  distance across the street); precision = true accepted / accepted, and the same for the
+  best (rank-0) candidates before rejection.
 * ATE (RMSE of position error) of the odometry, of the online correction (``corrected.tum``,
   what ``lc2/odom_corrected`` published) and of the final corrected keyframes, all in the
   ``map`` frame without any alignment (relocalisation is about the map frame), and after a
@@ -89,7 +91,8 @@ def ate(est: Trajectory, ref: Trajectory, align: bool = False,
 
 
 def read_loops(path: str | Path) -> list[dict[str, Any]]:
-    """Rows of a ``loops.csv`` (numbers as floats / ints, empty cells as NaN)."""
+    """Rows of a ``loops.csv`` (numbers as floats / ints, empty cells as NaN; files written
+    before ``street_yaw`` read it as NaN)."""
     rows = []
     with open(path, newline="") as fh:
         for r in csv.DictReader(fh):
@@ -98,7 +101,8 @@ def read_loops(path: str | Path) -> list[dict[str, Any]]:
                 "db_index": int(r["db_index"]), "rank": int(r["rank"]),
                 "x": float(r["x"]), "y": float(r["y"]), "z": float(r["z"]),
                 "status": r["status"], "reason": r["reason"],
-                "distance": float(r["distance"]) if r["distance"] else math.nan})
+                "distance": float(r["distance"]) if r["distance"] else math.nan,
+                "street_yaw": float(r["street_yaw"]) if r.get("street_yaw") else math.nan})
     return rows
 
 
@@ -232,6 +236,14 @@ def _ratio(num: int, den: int) -> float | None:
     return num / den if den else None
 
 
+def _loop_error(d: np.ndarray, street_yaw: float) -> float:
+    """Horizontal distance (m) of a loop's geotag from the truth ``d`` (truth minus geotag):
+    the whole of it, or for a cross-track loop the part across its street."""
+    if math.isnan(street_yaw):
+        return float(np.hypot(d[0], d[1]))
+    return abs(float(-math.sin(street_yaw) * d[0] + math.cos(street_yaw) * d[1]))
+
+
 def evaluate_run(folder: str | Path, cfg: Config, write: bool = True) -> dict[str, Any]:
     """Score a run folder (see the module); with ``write`` also as ``report.json`` there.
 
@@ -255,6 +267,8 @@ def evaluate_run(folder: str | Path, cfg: Config, write: bool = True) -> dict[st
         "keyframes": len(kf), "queries": counts.get("queries"),
         "candidates": counts.get("candidates"), "loops": len(loops),
         "accepted": sum(r["status"] == "accepted" for r in loops),
+        "cross_track_accepted": sum(r["status"] == "accepted" and not math.isnan(
+            r["street_yaw"]) for r in loops),
         "rejected": sum(r["status"] == "rejected" for r in loops),
         "pending": sum(r["status"] == "pending" for r in loops),
         "rejected_by_reason": {}, "latency_ms": summary.get("latency_ms", {}),
@@ -274,13 +288,16 @@ def evaluate_run(folder: str | Path, cfg: Config, write: bool = True) -> dict[st
         truth = []
         for r in loops:
             g = gt_of_kf.get(r["keyframe"])
-            truth.append(None if g is None else bool(
-                np.hypot(gt.positions[g, 0] - r["x"], gt.positions[g, 1] - r["y"])
-                <= cfg.demo.loop_true_m))
+            d = None if g is None else gt.positions[g, :2] - (r["x"], r["y"])
+            truth.append(None if d is None else bool(_loop_error(d, math.nan)
+                                                     <= cfg.demo.loop_true_m))
             r["true"] = truth[-1]
+            # what an accepted loop claims: a cross-track one, the position across its street
+            r["true_claim"] = None if d is None else bool(
+                _loop_error(d, r["street_yaw"]) <= cfg.demo.loop_true_m)
         acc = [r for r in loops if r["status"] == "accepted" and r["true"] is not None]
         best = [r for r in loops if r["rank"] == 0 and r["true"] is not None]
-        rep["true_accepted"] = sum(r["true"] for r in acc)
+        rep["true_accepted"] = sum(r["true_claim"] for r in acc)
         rep["false_accepted"] = len(acc) - rep["true_accepted"]
         rep["true_rejected"] = sum(bool(r["true"]) for r in loops if r["status"] == "rejected"
                                    and r["reason"] != "rank" and r["true"] is not None)
@@ -306,7 +323,10 @@ def format_report(rep: dict[str, Any]) -> str:
     """The report as text: loops, precision, ATE and per-stage latency."""
     lines = [f"keyframes {rep['keyframes']}, queries {rep['queries']}, "
              f"candidates {rep['candidates']}",
-             f"loops: {rep['accepted']} accepted, {rep['rejected']} rejected"
+             f"loops: {rep['accepted']} accepted"
+             + (f" ({rep['cross_track_accepted']} across a street only)"
+                if rep.get("cross_track_accepted") else "")
+             + f", {rep['rejected']} rejected"
              + (f", {rep['pending']} pending" if rep["pending"] else "")
              + (" (rejected by reason: " + ", ".join(
                  f"{k} {v}" for k, v in sorted(rep["rejected_by_reason"].items())) + ")"

@@ -40,7 +40,24 @@ odometry path:
    off for 95 keyframes before the test; true loops, even one in ten, score below 0.001;
 7. the loop is *consistent* when it is an inlier of that fit, ``ambiguous`` when the
    window has no observable fit, two, or one that chance explains, ``inconsistent``
-   otherwise.
+   otherwise;
+8. with ``consistency_cross_track`` and a known map frame (the graph's estimate gives the
+   heading of the odometry frame in the map at the loop), a window on one straight street
+   that has no observable fit may still say where the robot is *across* the street: a
+   tight fit of its loops (not observable), turning the odometry by that heading within
+   :data:`FRAME_TOLERANCE_DEG`, whose keyframes lie on a line (spread less than
+   ``consistency_min_extent_m`` across it) and whose geotags run at least that far along
+   it, pins the street's heading and the offset across it, and leaves only the shift along
+   it free. Every loop whose geotag lies within its tolerance of that line, across it, is
+   ``cross_track``: true loops, and the false ones that confuse a place with another of the
+   same street, which say the same across it. The line must beat chance across the street
+   (the test of 6, with ``q(e)`` the chance that a geotag scattered over the window's
+   spread across the street lands within ``e`` of the line), and the loops off it may hold
+   no second such line of that heading (a parallel street the retrieval confuses). A line
+   of another heading is no rival: the frame rules it out (in the town of seed 11, a street
+   end driven west, matched to the far end of another street driven east, made one). The
+   graph uses such a loop as a constraint across the street only
+   (:func:`~lc2_core.posegraph.graph.cross_track_edge`).
 
 Patterns that cannot all be right fail here whatever the graph's noise model says: many
 queries far apart along the odometry matched to one database image (a hub), matches that
@@ -58,9 +75,15 @@ import numpy as np
 
 from lc2_core.config import PoseGraphConfig
 
-__all__ = ["CONSISTENT", "ConsistencyVerdict", "odometry_consistency"]
+__all__ = ["CONSISTENT", "CROSS_TRACK", "FRAME_TOLERANCE_DEG", "ConsistencyVerdict",
+           "odometry_consistency"]
 
 CONSISTENT = "consistent"
+#: The verdict of a loop that agrees with a straight street's loops across the street only.
+CROSS_TRACK = "cross_track"
+#: A street line's fit must turn the odometry by the map frame's heading within this (deg):
+#: the odometry's heading drift over a window is a few degrees.
+FRAME_TOLERANCE_DEG = 15.0
 #: RANSAC hypotheses per window (pairs of loops): with 10 % of the window's loops true, 512
 #: pairs hold a true pair with probability 0.994.
 _HYPOTHESES = 512
@@ -80,14 +103,17 @@ class ConsistencyVerdict:
 
     Attributes:
         ok: (L,) the loop is consistent (only loops that were tested can be).
-        reason: per loop ``consistent``, ``inconsistent``, ``ambiguous`` or ``untested``
-            (not judged).
+        reason: per loop ``consistent``, ``inconsistent``, ``ambiguous``, ``cross_track``
+            or ``untested`` (not judged).
         support: (L,) inliers of the fit the loop was judged by (0 when untested).
+        street_yaw: (L,) for ``cross_track`` loops the heading (rad, in the geotags' frame)
+            of the street line, NaN for the others.
     """
 
     ok: np.ndarray
     reason: list[str]
     support: np.ndarray
+    street_yaw: np.ndarray
 
 
 def _rigid_from_pairs(p: np.ndarray, g: np.ndarray, a: np.ndarray, b: np.ndarray
@@ -123,7 +149,8 @@ def _cross_extent(p: np.ndarray) -> float:
 def odometry_consistency(odom_poses: np.ndarray, path_m: np.ndarray, target_xy: np.ndarray,
                          tested: np.ndarray, cfg: PoseGraphConfig,
                          judge: np.ndarray | None = None,
-                         seeds: np.ndarray | None = None) -> ConsistencyVerdict:
+                         seeds: np.ndarray | None = None,
+                         frame_yaw: np.ndarray | None = None) -> ConsistencyVerdict:
     """Judge each tested loop against the tested loops near it (see the module).
 
     Args:
@@ -138,6 +165,10 @@ def odometry_consistency(odom_poses: np.ndarray, path_m: np.ndarray, target_xy: 
         seeds: (L,) the seed of each loop's RANSAC draws (default its index; the online
             graph passes only the loops near the judged one, with the seeds they have in
             the whole set).
+        frame_yaw: (L,) the heading (rad) of the odometry frame in the map at each loop's
+            keyframe, as the graph's estimate has it (NaN where unknown; default unknown):
+            a judged loop without an observable fit is tested across a street only where
+            it is known (see the module, 8).
 
     Returns:
         The per-loop verdict; deterministic for given inputs.
@@ -155,6 +186,7 @@ def odometry_consistency(odom_poses: np.ndarray, path_m: np.ndarray, target_xy: 
     idx_tested = np.flatnonzero(tested)
     judged = idx_tested if judge is None else np.flatnonzero(tested & np.asarray(judge, bool))
     reason = ["untested"] * n
+    street = np.full(n, np.nan)
     radius, drift = cfg.loop_inlier_radius_m, cfg.consistency_drift
     for i in judged:
         win = idx_tested[np.abs(s[idx_tested] - s[i]) <= cfg.consistency_window_m]
@@ -162,6 +194,14 @@ def odometry_consistency(odom_poses: np.ndarray, path_m: np.ndarray, target_xy: 
         fit = _best_fit(p[win], yaw[win], g[win], tol, cfg, seed=int(seed_of[i]))
         if fit is None:
             reason[i] = "ambiguous"
+            frame = math.nan if frame_yaw is None else float(frame_yaw[i])
+            line = None if math.isnan(frame) or not cfg.consistency_cross_track else \
+                _street_line(p[win], yaw[win], g[win], tol, cfg, int(seed_of[i]), frame)
+            if line is not None:
+                across, street_yaw, count = line
+                k = int(np.flatnonzero(win == i)[0])
+                if across[k]:
+                    reason[i], street[i], support[i] = CROSS_TRACK, street_yaw, count
             continue
         best, score, res_fit = fit
         if _false_alarms(res_fit, g[win], tol, cfg.consistency_min_loops, int(best.sum())
@@ -179,16 +219,17 @@ def odometry_consistency(odom_poses: np.ndarray, path_m: np.ndarray, target_xy: 
         support[i] = int(best.sum())
         ok[i] = bool(best[int(np.flatnonzero(win == i)[0])])
         reason[i] = CONSISTENT if ok[i] else "inconsistent"
-    return ConsistencyVerdict(ok, reason, support)
+    return ConsistencyVerdict(ok, reason, support, street)
 
 
-def _false_alarms(res: np.ndarray, g: np.ndarray, tol: np.ndarray, k_min: int, k_max: int
-                  ) -> float:
+def _false_alarms(res: np.ndarray, g: np.ndarray, tol: np.ndarray, k_min: int, k_max: int,
+                  spread: float | None = None) -> float:
     """Number of false alarms of a rigid fit with residuals ``res`` over the window's ``m``
     loops (see the module): the fewest, over ``k`` from ``k_min`` to ``k_max``, of
     ``C(m, 2) C(m - 2, k - 2) q(e_k)^(k - 2)``, ``e_k`` the ``k``-th smallest residual and
     ``q(e)`` the chance that a geotag scattered at random over the window's area lands within
-    ``e`` of where the fit puts its keyframe."""
+    ``e`` of where the fit puts its keyframe - or, given the window's ``spread`` (m) across
+    a street line and residuals across it, within ``e`` of the line."""
     m = len(g)
     if k_max < max(k_min, 2):
         return math.inf
@@ -196,7 +237,8 @@ def _false_alarms(res: np.ndarray, g: np.ndarray, tol: np.ndarray, k_min: int, k
     e = np.maximum(np.sort(res), 0.5)
     best = math.inf
     for k in range(max(k_min, 2), k_max + 1):
-        q = min(1.0, math.pi * float(e[k - 1]) ** 2 / area)
+        q = min(1.0, (2.0 * float(e[k - 1]) / spread) if spread is not None
+                else math.pi * float(e[k - 1]) ** 2 / area)
         best = min(best, math.comb(m, 2) * math.comb(m - 2, k - 2) * q ** (k - 2))
     return best
 
@@ -217,10 +259,12 @@ def _msac(res: np.ndarray, tol: np.ndarray) -> np.ndarray:
 
 def _best_fit(p: np.ndarray, yaw: np.ndarray, g: np.ndarray, tol: np.ndarray,
               cfg: PoseGraphConfig, seed: int, observable: bool = True,
-              tight: float = _TIGHT) -> tuple[np.ndarray, float, np.ndarray] | None:
+              tight: float = _TIGHT, frame: float = math.nan
+              ) -> tuple[np.ndarray, float, np.ndarray] | None:
     """Inlier mask, MSAC score and residuals of the best-scoring tight rigid fit of at least
     ``consistency_min_loops`` inliers (observable ones only, unless ``observable`` is
-    false), or None."""
+    false; from hypotheses turning the odometry by ``frame`` within
+    :data:`FRAME_TOLERANCE_DEG` only, when it is finite), or None."""
     m = len(p)
     if m < cfg.consistency_min_loops or (observable and not _observable(p, yaw, cfg)):
         return None
@@ -235,6 +279,13 @@ def _best_fit(p: np.ndarray, yaw: np.ndarray, g: np.ndarray, tol: np.ndarray,
     if not usable.any():
         return None
     rot, t = _rigid_from_pairs(p, g, a[usable], b[usable])
+    if not math.isnan(frame):
+        turn = np.arctan2(rot[:, 1, 0], rot[:, 0, 0]) - frame
+        near = np.abs(np.arctan2(np.sin(turn), np.cos(turn))) <= math.radians(
+            FRAME_TOLERANCE_DEG)
+        if not near.any():
+            return None
+        rot, t = rot[near], t[near]
     # R p for every hypothesis and loop, written out (einsum "kij,mj->kmi" gives the same
     # bits 25x slower: it was half the online graph's time)
     rp = np.stack([rot[:, None, 0, 0] * p[None, :, 0] + rot[:, None, 0, 1] * p[None, :, 1],
@@ -267,9 +318,9 @@ def _best_fit(p: np.ndarray, yaw: np.ndarray, g: np.ndarray, tol: np.ndarray,
     return best
 
 
-def _refits(p: np.ndarray, g: np.ndarray, masks: np.ndarray) -> np.ndarray:
-    """(R, m) residuals of the least-squares 2-D rigid fit ``g ~ R p + t`` (Kabsch) on each
-    row's masked points (rows of fewer than 2 give garbage: the caller skips them)."""
+def _kabsch(p: np.ndarray, g: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """(R, m, 2) ``R p + t`` of the least-squares 2-D rigid fit ``g ~ R p + t`` (Kabsch) on
+    each row's masked points (rows of fewer than 2 give garbage: the callers skip them)."""
     w = masks.astype(np.float64)
     cnt = np.maximum(w.sum(1), 1.0)[:, None]
     cp, cg = (w @ p) / cnt, (w @ g) / cnt
@@ -280,4 +331,45 @@ def _refits(p: np.ndarray, g: np.ndarray, masks: np.ndarray) -> np.ndarray:
     t = cg - np.stack([c * cp[:, 0] - s * cp[:, 1], s * cp[:, 0] + c * cp[:, 1]], -1)
     fit = np.stack([c[:, None] * p[None, :, 0] - s[:, None] * p[None, :, 1],
                     s[:, None] * p[None, :, 0] + c[:, None] * p[None, :, 1]], -1)
-    return np.linalg.norm(fit + t[:, None] - g[None], axis=2)
+    return fit + t[:, None]
+
+
+def _refits(p: np.ndarray, g: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """(R, m) residuals of the least-squares 2-D rigid fit on each row's masked points."""
+    return np.linalg.norm(_kabsch(p, g, masks) - g[None], axis=2)
+
+
+def _street_line(p: np.ndarray, yaw: np.ndarray, g: np.ndarray, tol: np.ndarray,
+                 cfg: PoseGraphConfig, seed: int, frame: float
+                 ) -> tuple[np.ndarray, float, int] | None:
+    """The straight street a window without an observable fit lies on (see the module, 8),
+    its fits turning the odometry by ``frame`` (rad): the mask of the loops that agree with
+    it across the street, its heading (rad) in the geotags' frame and how many agree; None
+    when the window is no such street."""
+    fit = _best_fit(p, yaw, g, tol, cfg, seed, observable=False, frame=frame)
+    if fit is None:
+        return None
+    inl, score, _ = fit
+    extent = cfg.consistency_min_extent_m
+    if _cross_extent(p[inl]) >= extent:
+        return None  # the keyframes bend (a drifting odometry): no line to hold them to
+    q = g[inl] - g[inl].mean(0)
+    _, vecs = np.linalg.eigh(q.T @ q)
+    along = vecs[:, 1]
+    if np.ptp(q @ along) < extent:
+        return None  # the geotags do not run far enough along it to give its heading
+    normal = np.array([-along[1], along[0]])
+    across = np.abs((_kabsch(p, g, inl[None])[0] - g) @ normal)
+    agree = across <= tol
+    count = int(agree.sum())
+    spread = float(np.ptp(g @ normal)) + 2.0 * float(np.mean(tol))
+    if _false_alarms(across, g, tol, cfg.consistency_min_loops, count, spread) \
+            > cfg.consistency_nfa:
+        return None
+    rest = ~agree
+    second = _best_fit(p[rest], yaw[rest], g[rest], tol[rest], cfg, seed + 1,
+                       observable=False, tight=_RIVAL_TIGHT, frame=frame)
+    if (second is not None and second[1] >= cfg.consistency_ambiguity * score
+            and second[0].sum() >= cfg.consistency_ambiguity * rest.sum()):
+        return None  # a second line off this one: a parallel street the retrieval confuses
+    return agree, float(np.arctan2(along[1], along[0])), count

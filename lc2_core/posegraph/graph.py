@@ -58,7 +58,7 @@ from scipy.stats import chi2
 from lc2_core.config import PoseGraphConfig
 from lc2_core.geometry import path_length, se3_inverse
 from lc2_core.posegraph.candidates import LoopCandidate
-from lc2_core.posegraph.consistency import odometry_consistency
+from lc2_core.posegraph.consistency import CROSS_TRACK, odometry_consistency
 from lc2_core.posegraph.errors import PoseGraphError, UnknownKeyframeError
 from lc2_core.posegraph.stiffness import StiffnessEstimate, estimate_odom_rot_sigma
 
@@ -78,6 +78,7 @@ __all__ = [
     "build_geotag_graph",
     "candidates_to_loops",
     "chi2_threshold",
+    "cross_track_edge",
     "gate_applies",
     "gate_candidates",
     "geotag_key",
@@ -229,6 +230,21 @@ def _robust(base: gtsam.noiseModel.Base, kernel: str, width: float) -> gtsam.noi
     raise PoseGraphError(f"unknown loop kernel {kernel!r} (huber, cauchy or none)")
 
 
+def cross_track_edge(edge: LoopEdge, street_yaw: float) -> LoopEdge | None:
+    """``edge`` (a position-only geotag loop) as a constraint across a street of map heading
+    ``street_yaw`` only: its horizontal covariance keeps its sigma across the street and
+    takes :data:`FREE_Z_SCALE` times it along the street, as the free altitude does. None
+    for other edges (a full-pose loop's heading cannot be split so)."""
+    if edge.kind != "point" or edge.target_xyz is None:
+        return None
+    c, s = math.cos(street_yaw), math.sin(street_yaw)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    var = np.diag(edge.covariance).copy()
+    var[0] = FREE_Z_SCALE ** 2 * var[1]
+    cov = rot @ np.diag(var) @ rot.T
+    return dataclasses.replace(edge, covariance=0.5 * (cov + cov.T))
+
+
 def loop_factor(edge: LoopEdge, kernel: str = "none", width: float = 1.0
                 ) -> gtsam.NonlinearFactor:
     """The factor of a loop, optionally with a robust kernel of ``width`` (whitened units).
@@ -312,6 +328,9 @@ class LoopDecision:
             (information method; NaN otherwise).
         tau: the threshold ``info_norm`` was compared with (NaN when not tested).
         weight: the method's weight (information ``w``, GNC weight, PCM 1/0).
+        street_yaw: for a loop the consistency gate passed across a straight street only
+            (a *cross-track* loop, :func:`cross_track_edge`), the street's map heading
+            (rad); NaN for a loop that constrains the whole position.
     """
 
     accepted: bool
@@ -322,13 +341,21 @@ class LoopDecision:
     info_norm: float = math.nan
     tau: float = math.nan
     weight: float = math.nan
+    street_yaw: float = math.nan
+
+    @property
+    def cross_track(self) -> bool:
+        """The loop constrains the position across its street only."""
+        return not math.isnan(self.street_yaw)
 
     def to_dict(self) -> dict[str, object]:
-        """JSON-ready dict (NaN as None)."""
+        """JSON-ready dict (NaN as None; ``street_yaw`` only for a cross-track loop)."""
         out: dict[str, object] = {"accepted": self.accepted, "reason": self.reason}
         for k in ("residual", "chi2", "d2", "info_norm", "tau", "weight"):
             v = getattr(self, k)
             out[k] = None if math.isnan(v) else float(v)
+        if self.cross_track:
+            out["street_yaw"] = float(self.street_yaw)
         return out
 
 
@@ -898,7 +925,9 @@ def solve(lg: LoopGraph, cfg: PoseGraphConfig,
     configured = sigma = cfg.odom_sigma
     est: StiffnessEstimate | None = None
     for _ in range(ADAPT_ROUNDS):
-        acc = [e for e, d in zip(lg.loops, res.decisions, strict=True) if d.accepted]
+        # loops held across a street only say nothing of the drift along it
+        acc = [e for e, d in zip(lg.loops, res.decisions, strict=True)
+               if d.accepted and not d.cross_track]
         est = estimate_odom_rot_sigma(
             lg.odom_poses, np.array([e.index_a for e in acc], dtype=np.int64),
             np.array([np.asarray(e.target_xyz)[:2] for e in acc]).reshape(-1, 2),
@@ -943,16 +972,22 @@ def _solve_fixed(lg: LoopGraph, cfg: PoseGraphConfig, method: str) -> SolveResul
     """:func:`solve` at the graph's own odometry noise."""
     t0 = time.perf_counter()
     gated = method != "none" and gate_applies(lg.loops, cfg)
-    keep = (_consistency(lg, np.ones(len(lg.loops), dtype=bool), cfg) if gated
-            else [None] * len(lg.loops))
+    street = np.full(len(lg.loops), np.nan)
+    if gated:
+        keep, street = _gate_verdicts(lg, np.ones(len(lg.loops), dtype=bool), cfg)
+        lg = _with_street_edges(lg, street)
+    else:
+        keep = [None] * len(lg.loops)
     kept = [e for e, r in zip(lg.loops, keep, strict=True) if r is None]
-    sub = lg if len(kept) == len(lg.loops) else dataclasses.replace(
-        _reanchored(lg, np.array([r is None for r in keep]), cfg), loops=kept)
+    full = np.array([r is None for r in keep]) & np.isnan(street)
+    sub = lg if len(kept) == len(lg.loops) and full.all() else dataclasses.replace(
+        _reanchored(lg, full, cfg), loops=kept)
     values, sub_decisions, rounds = _run_method(sub, cfg, method)
     it = iter(sub_decisions)
-    decisions = [next(it) if r is None else LoopDecision(False, r) for r in keep]
+    decisions = [dataclasses.replace(next(it), street_yaw=float(y)) if r is None
+                 else LoopDecision(False, r) for r, y in zip(keep, street, strict=True)]
     if gated:
-        values, decisions = _post_gate(lg, cfg, values, decisions)
+        values, decisions, lg = _post_gate(lg, cfg, values, decisions)
     if lg.loops and not any(d.accepted for d in decisions):
         # no loop: the odometry itself (a solve the refused loops bent may not have relaxed)
         start = _reanchored(lg, np.zeros(len(lg.loops), dtype=bool), cfg)
@@ -999,15 +1034,43 @@ def _known_frame(cfg: PoseGraphConfig) -> bool:
             and cfg.anchor_rot_sigma <= KNOWN_FRAME_ROT_SIGMA)
 
 
-def _consistency(lg: LoopGraph, tested: np.ndarray, cfg: PoseGraphConfig
-                 ) -> list[str | None]:
-    """Per loop None when the odometry-consistency gate passes it (or it is not tested),
-    else the rejection reason (``odometry_inconsistent`` / ``odometry_ambiguous``)."""
+def _gate_verdicts(lg: LoopGraph, tested: np.ndarray, cfg: PoseGraphConfig
+                   ) -> tuple[list[str | None], np.ndarray]:
+    """The odometry-consistency gate on the ``tested`` loops: per loop None when it passes
+    (or is not tested), else the rejection reason (``odometry_inconsistent`` /
+    ``odometry_ambiguous``), and per loop the heading of the street it constrains the
+    position across (NaN for the others; see :func:`cross_track_edge`). Position-only loops
+    without an observable fit are tested across a street once enough loops pass whole
+    (``consistency_min_loops``) to fix the map frame: a rigid fit of those gives its
+    heading."""
     ia = np.array([e.index_a for e in lg.loops])
-    targets = np.stack([np.asarray(e.target_xyz)[:2] for e in lg.loops])
-    verdict = odometry_consistency(lg.odom_poses[ia], lg.path_length[ia], targets, tested, cfg)
-    return [None if (ok or not t) else f"odometry_{why}"
-            for ok, t, why in zip(verdict.ok, tested, verdict.reason, strict=True)]
+    odom, path = lg.odom_poses[ia], lg.path_length[ia]
+    targets = np.stack([np.asarray(e.target_xyz) for e in lg.loops])
+    verdict = odometry_consistency(odom, path, targets[:, :2], tested, cfg)
+    reason, street = list(verdict.reason), verdict.street_yaw
+    held = np.array([why == "ambiguous" and e.kind == "point"
+                     for why, e in zip(reason, lg.loops, strict=True)])
+    if (cfg.consistency_cross_track and held.any()
+            and int(verdict.ok.sum()) >= cfg.consistency_min_loops):
+        t = align_4dof(odom[verdict.ok, :3, 3], targets[verdict.ok],
+                       inlier_m=4.0 * cfg.loop_inlier_radius_m)
+        frame = np.full(len(lg.loops), math.atan2(t[1, 0], t[0, 0]))
+        line = odometry_consistency(odom, path, targets[:, :2], tested, cfg, judge=held,
+                                    frame_yaw=frame)
+        reason = [line.reason[n] if held[n] else why for n, why in enumerate(reason)]
+        street = np.where(held, line.street_yaw, np.nan)
+    reasons = [None if ok or not t or why == CROSS_TRACK else f"odometry_{why}"
+               for ok, t, why in zip(verdict.ok, tested, reason, strict=True)]
+    return reasons, street
+
+
+def _with_street_edges(lg: LoopGraph, street: np.ndarray) -> LoopGraph:
+    """``lg`` with the loops of a finite ``street`` heading as cross-track edges."""
+    if np.isnan(street).all():
+        return lg
+    loops = [e if math.isnan(y) else cross_track_edge(e, float(y)) or e
+             for e, y in zip(lg.loops, street, strict=True)]
+    return dataclasses.replace(lg, loops=loops)
 
 
 def _reanchored(lg: LoopGraph, mask: np.ndarray, cfg: PoseGraphConfig) -> LoopGraph:
@@ -1032,24 +1095,36 @@ def _reanchored(lg: LoopGraph, mask: np.ndarray, cfg: PoseGraphConfig) -> LoopGr
 
 
 def _post_gate(lg: LoopGraph, cfg: PoseGraphConfig, values: gtsam.Values,
-               decisions: list[LoopDecision]) -> tuple[gtsam.Values, list[LoopDecision]]:
-    """The gate on the set the method accepted: refuse the loops it fails (dropping some can
-    leave others without support, so repeat until the set is stable), re-solve, and give
-    every decision its residual at the final solution."""
+               decisions: list[LoopDecision]
+               ) -> tuple[gtsam.Values, list[LoopDecision], LoopGraph]:
+    """The gate on the set the method accepted: refuse the loops it fails and hold to their
+    street the ones it passes across a street only (dropping some can leave others without
+    support, so repeat until the set is stable), re-solve, and give every decision its
+    residual at the final solution. Returns the graph with the edges the decisions hold."""
     changed = False
     for _ in range(len(lg.loops)):
         accepted = np.array([d.accepted for d in decisions], dtype=bool)
-        reasons = _consistency(lg, accepted, cfg)
-        if all(r is None for r in reasons):
+        reasons, street = _gate_verdicts(lg, accepted, cfg)
+        # a loop that passed whole and now passes across only is held across only (one that
+        # passed across only is not made whole again: the loops fixing its frame may change)
+        narrowed = accepted & ~np.isnan(street) & np.array([not d.cross_track
+                                                             for d in decisions])
+        if all(r is None for r in reasons) and not narrowed.any():
             break
         changed = True
+        keep_street = np.array([d.street_yaw for d in decisions])
+        keep_street[narrowed] = street[narrowed]
+        lg = _with_street_edges(lg, np.where(narrowed, street, np.nan))
         decisions = [d if r is None else dataclasses.replace(d, accepted=False, reason=r)
                      for d, r in zip(decisions, reasons, strict=True)]
+        decisions = [dataclasses.replace(d, street_yaw=float(y))
+                     for d, y in zip(decisions, keep_street, strict=True)]
     if changed:
         accepted = np.array([d.accepted for d in decisions], dtype=bool)
-        start = _reanchored(lg, accepted, cfg)
+        start = _reanchored(lg, accepted & np.array([not d.cross_track for d in decisions]),
+                            cfg)
         values = optimize(start.graph_with(accepted), start.initial, cfg.max_iterations)
         res, c2 = _residuals(lg, values)
         decisions = [dataclasses.replace(d, residual=float(res[n]), chi2=float(c2[n]))
                      for n, d in enumerate(decisions)]
-    return values, decisions
+    return values, decisions, lg

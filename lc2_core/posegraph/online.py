@@ -92,7 +92,7 @@ from lc2_core.config import PoseGraphConfig
 from lc2_core.geometry import path_length, se3_inverse
 from lc2_core.io import atomic_open
 from lc2_core.posegraph.candidates import LoopCandidate
-from lc2_core.posegraph.consistency import odometry_consistency
+from lc2_core.posegraph.consistency import CROSS_TRACK, odometry_consistency
 from lc2_core.posegraph.errors import (
     GraphStateError,
     LoopLimitError,
@@ -106,6 +106,7 @@ from lc2_core.posegraph.graph import (
     anchor_noise,
     build_geotag_graph,
     chi2_threshold,
+    cross_track_edge,
     gate_applies,
     gate_candidates,
     geotag_key,
@@ -319,7 +320,7 @@ class OnlinePoseGraph:
         self._anchor = np.eye(4)
         self._bootstrapped = False
         self._recheck_cursor = 0
-        self._edges: dict[int, LoopEdge] = {}
+        self._edges: dict[int, tuple[float, LoopEdge]] = {}  # per record: street, edge
         self._reject_streak = 0
         self._prior: _PosePrior | None = None
         # the odometry factors' rotation sigma: the configured one until a batch solve
@@ -515,9 +516,10 @@ class OnlinePoseGraph:
         self._indexed = 0  # self._loops[:n] are indexed
         self._window_path: list[float] = []  # sorted path length of the _gated loops
         self._window_at: list[int] = []  # their positions in _gated, in that order
-        # the consistency gate's verdict per loop (id) with the window it was judged on: the
-        # same window gives the same verdict (the gate is deterministic), so it is reused
-        self._gate_cache: dict[int, tuple[tuple[int, ...], str | None]] = {}
+        # the consistency gate's verdict per loop (id) with the window it was judged on and
+        # whether a frame was known: the same key gives the same verdict, so it is reused
+        self._gate_cache: dict[int, tuple[tuple[tuple[int, ...], bool], str | None,
+                                          float]] = {}
 
     def _anchor_factor(self) -> gtsam.PriorFactorPose3:
         """The weak anchor on keyframe 0, or once keyframes are merged, the prior on the
@@ -664,19 +666,25 @@ class OnlinePoseGraph:
         self._process()
         return rec
 
-    def _edge(self, rec: LoopRecord) -> LoopEdge:
-        """The loop's edge (built once per record and configuration)."""
-        key = id(rec)
-        if key not in self._edges:
-            self._edges[key] = self._make_edge(rec)
-        return self._edges[key]
+    def _edge(self, rec: LoopRecord, street: float | None = None) -> LoopEdge:
+        """The loop's edge: across the street of map heading ``street`` only when that is
+        finite (default: the street of its decision). Built once per record, configuration
+        and street."""
+        street = rec.decision.street_yaw if street is None else street
+        cached = self._edges.get(id(rec))
+        if cached is None or not (cached[0] == street or (math.isnan(cached[0])
+                                                          and math.isnan(street))):
+            cached = (street, self._make_edge(rec, street))
+            self._edges[id(rec)] = cached
+        return cached[1]
 
-    def _make_edge(self, rec: LoopRecord) -> LoopEdge:
+    def _make_edge(self, rec: LoopRecord, street: float) -> LoopEdge:
         c = rec.candidate
         lg = build_geotag_graph(np.eye(4)[None], [GeotagLoop(0, c.db_index, c.xyz, c.yaw)],
                                 self.cfg, initial_map_odom=np.eye(4))
-        e = lg.loops[0]
-        return dataclasses.replace(e, key_a=keyframe_key(rec.keyframe), index_a=rec.keyframe)
+        e = dataclasses.replace(lg.loops[0], key_a=keyframe_key(rec.keyframe),
+                                index_a=rec.keyframe)
+        return e if math.isnan(street) else cross_track_edge(e, street) or e
 
     def _geotag_prior(self, rec: LoopRecord, edge: LoopEdge
                       ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
@@ -729,13 +737,14 @@ class OnlinePoseGraph:
         m = ax @ self._isam.marginalCovariance(edge.key_a) @ ax.T
         return studentized_d2(m, -b, 1.0 if in_graph else 0.0)
 
-    def _decide(self, edge: LoopEdge, d2: float) -> LoopDecision:
+    def _decide(self, edge: LoopEdge, d2: float, street: float = math.nan) -> LoopDecision:
+        """The information test's verdict on a loop of ``edge`` (held across ``street``)."""
         nominal = float(np.linalg.norm(edge.nominal_information))
         w = 1.0 / (1.0 + d2 / edge.threshold_d2)
         tau = self.cfg.information_threshold or 0.5 * nominal
         ok = d2 <= edge.threshold_d2 or self.cfg.rejection == "none"
         return LoopDecision(ok, "accepted" if ok else "low_information", d2=d2,
-                            info_norm=w * nominal, tau=tau, weight=w)
+                            info_norm=w * nominal, tau=tau, weight=w, street_yaw=street)
 
     def _process(self, recheck: bool = False) -> None:
         """Handle pending loops, then (``recheck``) the scheduled re-check."""
@@ -748,13 +757,13 @@ class OnlinePoseGraph:
                 self._schedule()
             return
         for rec in pending:
-            edge = self._edge(rec)
-            why = self._inconsistent(rec)
+            why, street = self._gate_verdict(rec)
             if why is not None:
                 # not counted in the streak: the gate refuses loops, it does not doubt the graph
                 rec.status, rec.decision = LoopStatus.REJECTED, LoopDecision(False, why)
                 continue
-            rec.decision = self._decide(edge, self._d2(rec, edge, in_graph=False))
+            edge = self._edge(rec, street)
+            rec.decision = self._decide(edge, self._d2(rec, edge, in_graph=False), street)
             if rec.decision.accepted:
                 factors, values = self._geotag_prior(rec, edge)
                 factors.add(loop_factor(edge))
@@ -817,38 +826,58 @@ class OnlinePoseGraph:
                 or _retestable(self._gated[i].decision.reason)]
 
     def _gate_is_cached(self, rec: LoopRecord) -> bool:
-        """Whether :meth:`_inconsistent` on ``rec`` would reuse its last verdict (or not run
+        """Whether :meth:`_gate_verdict` on ``rec`` would reuse its last verdict (or not run
         the gate at all)."""
         if not self.cfg.consistency_gate:
             return True
         cached = self._gate_cache.get(id(rec))
-        return cached is not None and cached[0] == tuple(self._gate_window(rec))
+        return cached is not None and cached[0] == self._gate_key(rec)
 
-    def _inconsistent(self, rec: LoopRecord) -> str | None:
+    def _gate_verdict(self, rec: LoopRecord) -> tuple[str | None, float]:
         """The odometry-consistency gate on ``rec`` against the loops past the pre-graph
         gates, as the batch solve's first gate (the information test against the estimate
         plays the part of its second): None when it passes (or the gate does not apply),
-        else the rejection reason. Only the loops within ``consistency_window_m`` of path
-        take part (the gate's verdict depends on no other), found in the sorted index: the
-        work per loop is bounded by the window, not the whole set."""
-        at = self._gate_window(rec)
-        window = tuple(at)
+        else the rejection reason; and the map heading of the street it passes across only
+        (a cross-track loop, possible once the graph is bootstrapped), NaN when it passes
+        whole. Only the loops within ``consistency_window_m`` of path take part (the gate's
+        verdict depends on no other), found in the sorted index: the work per loop is
+        bounded by the window, not the whole set."""
+        key = self._gate_key(rec)
         cached = self._gate_cache.get(id(rec))
-        if cached is not None and cached[0] == window:
-            return cached[1]
-        recs = [self._gated[i] for i in at]
-        why: str | None = None
+        if cached is not None and cached[0] == key:
+            return cached[1], cached[2]
+        recs = [self._gated[i] for i in key[0]]
+        why, street = None, math.nan
         if gate_applies([self._edge(r) for r in recs], self.cfg):
             judge = np.array([r is rec for r in recs])
+            frame = np.full(len(recs), math.nan)
+            if key[1]:
+                # the map heading of the odometry frame at the loop, as the estimate has it
+                est = self._isam.calculateEstimatePose3(keyframe_key(rec.keyframe)).matrix()
+                odom = self._odom[rec.keyframe]
+                frame[judge] = (math.atan2(est[1, 0], est[0, 0])
+                                - math.atan2(odom[1, 0], odom[0, 0]))
             verdict = odometry_consistency(
                 np.stack([self._odom[r.keyframe] for r in recs]),
                 np.array([self._path[r.keyframe] for r in recs]),
-                np.array([r.candidate.xyz[:2] for r in recs]), np.ones(len(recs), dtype=bool),
-                self.cfg, judge=judge, seeds=np.array(at))
+                np.array([r.candidate.xyz[:2] for r in recs]),
+                np.ones(len(recs), dtype=bool), self.cfg, judge=judge, seeds=np.array(key[0]),
+                frame_yaw=frame)
             n = int(np.argmax(judge))
-            why = None if verdict.ok[n] else f"odometry_{verdict.reason[n]}"
-        self._gate_cache[id(rec)] = (window, why)
-        return why
+            if verdict.reason[n] == CROSS_TRACK:
+                street = float(verdict.street_yaw[n])
+            elif not verdict.ok[n]:
+                why = f"odometry_{verdict.reason[n]}"
+        self._gate_cache[id(rec)] = (key, why, street)
+        return why, street
+
+    def _gate_key(self, rec: LoopRecord) -> tuple[tuple[int, ...], bool]:
+        """What the gate's verdict on ``rec`` depends on: its window, and whether the graph
+        has a map frame to test it across a street in (bootstrapped, a position-only loop
+        on a keyframe still in iSAM2)."""
+        framed = (self.cfg.consistency_cross_track and self._bootstrapped
+                  and rec.keyframe >= self._base and self._edge(rec).kind == "point")
+        return tuple(self._gate_window(rec)), framed
 
     def _span(self, records: list[LoopRecord]) -> float:
         """Largest horizontal odometry distance between the keyframes of ``records``: the
@@ -878,7 +907,7 @@ class OnlinePoseGraph:
         for i in range(min(self.cfg.online_max_checks, len(testable))):
             rec = testable[(start + i) % len(testable)]
             if self._path[rec.keyframe] < closed and not self._gate_is_cached(rec):
-                self._inconsistent(rec)
+                self._gate_verdict(rec)
                 return
 
     def _recheck(self) -> None:
@@ -908,9 +937,8 @@ class OnlinePoseGraph:
         readmit_values = gtsam.Values()
         readmitted: list[tuple[LoopRecord, int]] = []
         for rec in batch:
-            edge = self._edge(rec)
             in_graph = rec.status == LoopStatus.ACCEPTED
-            why = self._inconsistent(rec)
+            why, street = self._gate_verdict(rec)
             if why is not None:
                 if in_graph:
                     remove.append(rec.factor_index)
@@ -918,10 +946,19 @@ class OnlinePoseGraph:
                 if in_graph or rec.decision.reason.startswith("odometry_"):
                     rec.decision = LoopDecision(False, why)
                 continue
-            decision = self._decide(edge, self._d2(rec, edge, in_graph=in_graph))
+            # a loop held across its street stays so (the loops fixing the frame change)
+            street = rec.decision.street_yaw if in_graph and rec.decision.cross_track \
+                else street
+            # a whole loop now passed across its street only: swapped for the narrower one
+            narrowed = in_graph and not rec.decision.cross_track and not math.isnan(street)
+            if narrowed:
+                remove.append(rec.factor_index)
+                rec.status, rec.factor_index, in_graph = LoopStatus.REJECTED, -1, False
+            edge = self._edge(rec, street)
+            decision = self._decide(edge, self._d2(rec, edge, in_graph=in_graph), street)
             # a loop the gate held back was never doubted by the information test
-            admit = decision.accepted if rec.decision.reason.startswith("odometry_") else (
-                decision.d2 <= _READMIT * edge.threshold_d2)
+            admit = decision.accepted if narrowed or rec.decision.reason.startswith(
+                "odometry_") else decision.d2 <= _READMIT * edge.threshold_d2
             if in_graph or admit:
                 rec.decision = decision
             if in_graph and not decision.accepted:
