@@ -91,6 +91,9 @@ class LoopEvaluation:
             methods[name] = {
                 "n_accepted": int(acc.sum()),
                 "n_true_accepted": tp,
+                # accepted across a straight street only; their truth is still the whole
+                # distance, so one that confuses two places of its street counts as false
+                "n_cross_track": sum(d.accepted and d.cross_track for d in dec),
                 "precision": tp / int(acc.sum()) if acc.any() else None,
                 "recall": tp / n_true if n_true else None,
                 "ate_rmse": ate_rmse(self.results[name].poses, self.gt),

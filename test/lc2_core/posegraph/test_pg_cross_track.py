@@ -22,6 +22,7 @@ from lc2_core.evaluation.trajectory_metrics import ate_rmse
 from lc2_core.geometry import se3_inverse, yaw_matrix
 from lc2_core.posegraph import GeotagLoop, LoopCandidate, OnlinePoseGraph, build_geotag_graph, solve
 from lc2_core.posegraph.consistency import CROSS_TRACK, odometry_consistency
+from lc2_core.posegraph.evaluate import evaluate_loops
 from lc2_core.posegraph.graph import cross_track_edge, loop_factor
 from lc2_core.posegraph.online import LoopStatus
 
@@ -193,3 +194,21 @@ def test_the_online_graph_holds_the_street_and_saves_it(street, tmp_path) -> Non
     np.testing.assert_array_equal([r.decision.street_yaw for r in back.loops],
                                   [r.decision.street_yaw for r in on.loops])
     assert [r.status for r in back.loops] == [r.status for r in on.loops]
+
+
+def test_eval_loops_counts_the_loops_held_across_the_street(street) -> None:
+    """``lc2 eval loops``'s summary: the cross-track loops are counted, and the ones that
+    confuse two places of the street count as false loops there."""
+    gt, odom = street["gt"], street["odom"]
+    stamps = 0.1 * np.arange(len(gt))
+    cands = [LoopCandidate(stamps[lp.keyframe], lp.keyframe, lp.db_index, *lp.xyz)
+             for lp in street["loops"]]
+    db_xy = gt[np.arange(0, len(gt), 5), :2, 3]
+    ev = evaluate_loops(stamps, odom, gt, cands, db_xy, CFG, methods=("information",))
+    m = ev.summary()["methods"]["information"]
+    dec = ev.decisions["information"]
+    cross = np.array([d.accepted and d.cross_track for d in dec])
+    assert m["n_cross_track"] == int(cross.sum()) >= 0.8 * _far(street).sum()
+    # 60 m on is false (the last ones, clamped at the street's end, are nearer)
+    assert ev.truth[cross & street["shifted"]].mean() < 0.1
+    assert m["n_true_accepted"] < m["n_accepted"]
