@@ -106,6 +106,7 @@ from lc2_core.msgs import path_cdr, pose_to_matrix
 from lc2_core.posegraph.candidates import LoopCandidate
 from lc2_core.posegraph.online import (
     LocalizationState,
+    LoopRecord,
     LoopStatus,
     PriorDecision,
 )
@@ -146,7 +147,7 @@ try:
 except ImportError:  # a PyPI install on which `python -m lc2_ros.build_interfaces` never ran
     TFMessage = None
 
-__all__ = ["INITIAL_POSE", "PoseGraphNode", "candidates_from_table", "main"]
+__all__ = ["INITIAL_POSE", "PoseGraphNode", "candidates_from_table", "loop_marker_id", "main"]
 
 #: RViz's *2D Pose Estimate* topic (absolute, as AMCL's; remap ``/initialpose:=...``).
 INITIAL_POSE = "/initialpose"
@@ -158,8 +159,17 @@ _HOUSEKEEPING_S = 0.25
 _INPUT_REASONS = {"odom": "bad_odometry", "candidates": "malformed_candidates",
                   "initial_pose": "bad_initial_pose"}
 
-_COLORS = {LoopStatus.PENDING: (1.0, 0.85, 0.0), LoopStatus.ACCEPTED: (0.1, 0.9, 0.2),
-           LoopStatus.REJECTED: (0.95, 0.1, 0.1)}
+#: ``lc2/loops`` marker id -> (what its segments are, colour): pending yellow, accepted green,
+#: rejected red, accepted across a straight street only (a cross-track loop) cyan.
+_MARKERS = ((LoopStatus.PENDING, (1.0, 0.85, 0.0)), (LoopStatus.ACCEPTED, (0.1, 0.9, 0.2)),
+            (LoopStatus.REJECTED, (0.95, 0.1, 0.1)), ("cross_track", (0.0, 0.8, 0.9)))
+
+
+def loop_marker_id(rec: LoopRecord) -> int:
+    """The ``lc2/loops`` marker (index of :data:`_MARKERS`) a loop's segment goes to."""
+    if rec.status == LoopStatus.ACCEPTED and rec.decision.cross_track:
+        return 3
+    return [kind for kind, _ in _MARKERS].index(rec.status)
 
 
 def candidates_from_table(msg: PointCloud2) -> list[LoopCandidate]:
@@ -669,23 +679,24 @@ class PoseGraphNode(Lc2Node):
         self.diag.published("lc2/path")
 
     def _publish_loops(self, view: GraphView) -> None:
-        """All loops as segments keyframe -> geotag, one LINE_LIST marker per status (ids 0-2:
-        pending yellow, accepted green, rejected red; DELETE when a status has none): three
-        markers however many loops. One arrow marker per loop cost ~42 us to build and as
-        much to publish, holding every node's GIL (~45 ms per update in the demo)."""
+        """All loops as segments keyframe -> geotag, one LINE_LIST marker per kind
+        (:data:`_MARKERS`, ids 0-3: pending yellow, accepted green, rejected red, accepted
+        across a street only cyan; DELETE when a kind has none): four markers however many
+        loops. One arrow marker per loop cost ~42 us to build and as much to publish,
+        holding every node's GIL (~45 ms per update in the demo)."""
         self._loops_dirty = False
-        ends: dict[LoopStatus, list[Point]] = {status: [] for status in _COLORS}
+        ends: list[list[Point]] = [[] for _ in _MARKERS]
         for rec, a in zip(view.loops, view.loop_xyz, strict=True):
             c = rec.candidate
-            ends[rec.status] += [Point(x=float(a[0]), y=float(a[1]), z=float(a[2])),
-                                 Point(x=c.x, y=c.y, z=c.z)]
+            ends[loop_marker_id(rec)] += [Point(x=float(a[0]), y=float(a[1]), z=float(a[2])),
+                                          Point(x=c.x, y=c.y, z=c.z)]
         header = make_header(self._last_stamp_ns, self.cfg.nodes.map_frame)
         out = MarkerArray()
-        for i, (status, points) in enumerate(ends.items()):
+        for i, ((_, color), points) in enumerate(zip(_MARKERS, ends, strict=True)):
             m = Marker(header=header, ns="lc2_loops", id=i, type=Marker.LINE_LIST,
                        action=Marker.ADD if points else Marker.DELETE, points=points)
             m.scale.x = 0.2
-            m.color.r, m.color.g, m.color.b = _COLORS[status]
+            m.color.r, m.color.g, m.color.b = color
             m.color.a = 0.9
             m.pose.orientation.w = 1.0
             out.markers.append(m)

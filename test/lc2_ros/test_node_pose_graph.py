@@ -21,7 +21,9 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from lc2_core import candidate_table, decision_table
 from lc2_core.geometry import yaw_matrix
-from lc2_core.posegraph.online import LoopStatus
+from lc2_core.posegraph.candidates import LoopCandidate
+from lc2_core.posegraph.graph import LoopDecision
+from lc2_core.posegraph.online import LoopRecord, LoopStatus
 from lc2_ros.conversions import (
     array_to_cloud,
     cloud_to_array,
@@ -31,7 +33,7 @@ from lc2_ros.conversions import (
     stamp_to_ns,
     transform_to_matrix,
 )
-from lc2_ros.pose_graph_node import PoseGraphNode
+from lc2_ros.pose_graph_node import PoseGraphNode, loop_marker_id
 
 STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -350,3 +352,16 @@ def test_odometry_burst_while_the_node_is_busy(ros: Any, depth: int, all_kept: b
     ros.spin_for(0.3)
     got = node.diag.snapshot()["inputs"].get("odom", 0)
     assert got == len(od) if all_kept else got < len(od) // 2
+
+
+def test_loops_held_across_a_street_get_their_own_marker() -> None:
+    """``lc2/loops``: a loop accepted across a straight street only is drawn apart from the
+    whole ones (its own LINE_LIST, cyan), every other loop by its status."""
+    cand = LoopCandidate(1.0, 0, 3, 1.0, 2.0, 0.0)
+    ids = [loop_marker_id(LoopRecord(cand, 0, status, LoopDecision(ok, why, street_yaw=y)))
+           for status, ok, why, y in (
+               (LoopStatus.PENDING, False, "pending", float("nan")),
+               (LoopStatus.ACCEPTED, True, "accepted", float("nan")),
+               (LoopStatus.REJECTED, False, "odometry_ambiguous", float("nan")),
+               (LoopStatus.ACCEPTED, True, "accepted", 0.5))]
+    assert ids == [0, 1, 2, 3]
