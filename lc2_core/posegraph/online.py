@@ -1024,7 +1024,12 @@ class OnlinePoseGraph:
             # loops just refused: 10 m off while localizing)
             self._anchor = result.poses[0].copy()
         self._reject_streak = 0
-        self._solved_with, self._accepted_since = int(result.accepted.sum()), 0
+        # every accepted loop, the merged keyframes' too: the next stiffness re-estimate
+        # waits for as many again, a logarithmic number of batch solves however long the
+        # drive (counting the window's alone re-solved it once per window: 19 solves of
+        # about 1 s in 20k keyframes of bench_longdrive)
+        self._solved_with = sum(r.status == LoopStatus.ACCEPTED for r in self._loops)
+        self._accepted_since = 0
         prior, self._prior = self._prior, None
         self._restart(result.poses)
         log.info("bootstrap: %d of %d loops accepted", int(result.accepted.sum()), len(usable))

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
+import math
 
 import numpy as np
 import pytest
@@ -218,3 +220,22 @@ def test_a_saved_100k_keyframe_graph_loads_back_identically(tmp_path):
     back.add_keyframe(100_000.0, saved["odom"][-1] @ yaw_matrix(0.0, (1.0, 0.0, 0.0)))
     assert len(back.poses()) == 100_001
     np.testing.assert_array_equal(back.poses()[:98_000], saved["estimate"][:98_000])
+
+
+def test_a_merged_graph_re_estimates_the_stiffness_as_rarely_as_the_full_one(caplog):
+    """The batch solves that re-estimate the odometry stiffness wait for twice the accepted
+    loops of the last one - every accepted loop, the merged keyframes' too - so a long
+    drive runs a logarithmic number of them, merged or not (counting the window's loops
+    alone re-solved a merged graph once per window: 19 solves of ~1 s in 20k keyframes)."""
+    _, odom, cands = _block_drive(1200)
+    counts = {}
+    for window in (0, 150):
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="lc2_core.posegraph.online"):
+            og = _drive(OnlinePoseGraph(dataclasses.replace(
+                CFG, full_resolution_keyframes=window)), odom, cands)
+        counts[window] = sum("estimate the odometry stiffness" in r.getMessage()
+                             for r in caplog.records)
+        accepted = sum(r.status == LoopStatus.ACCEPTED for r in og.loops)
+    assert og.merged_keyframes >= 900
+    assert counts[150] == counts[0] <= math.log2(accepted) + 1
