@@ -385,15 +385,17 @@ def write_report(ev: LoopEvaluation, out_dir: str | Path, title: str = "") -> li
     wr = csv.writer(buf, lineterminator="\n")
     names = list(ev.decisions)
     wr.writerow(["query_stamp", "query_index", "db_index", "distance", "true",
-                 *[f"{n}_{k}" for n in names for k in ("accepted", "reason", "residual")]])
+                 *[f"{n}_{k}" for n in names
+                   for k in ("accepted", "reason", "residual", "street_yaw")]])
     for i, c in enumerate(ev.candidates):
         row: list[Any] = [f"{c.query_stamp:.9f}", c.query_index, c.db_index,
                           "" if math.isnan(c.distance) else f"{c.distance:.6f}",
                           int(ev.truth[i])]
         for n in names:
             d = ev.decisions[n][i]
-            row += [int(d.accepted), d.reason, "" if math.isnan(d.residual)
-                    else f"{d.residual:.3f}"]
+            row += [int(d.accepted), d.reason,
+                    "" if math.isnan(d.residual) else f"{d.residual:.3f}",
+                    "" if math.isnan(d.street_yaw) else f"{d.street_yaw:.6f}"]
         wr.writerow(row)
     atomic_write_text(out / "loops.csv", buf.getvalue())
     paths.append(out / "loops.csv")

@@ -11,6 +11,7 @@ odometry).
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import math
 
@@ -22,7 +23,7 @@ from lc2_core.evaluation.trajectory_metrics import ate_rmse
 from lc2_core.geometry import se3_inverse, yaw_matrix
 from lc2_core.posegraph import GeotagLoop, LoopCandidate, OnlinePoseGraph, build_geotag_graph, solve
 from lc2_core.posegraph.consistency import CROSS_TRACK, odometry_consistency
-from lc2_core.posegraph.evaluate import evaluate_loops
+from lc2_core.posegraph.evaluate import evaluate_loops, write_report
 from lc2_core.posegraph.graph import cross_track_edge, loop_factor
 from lc2_core.posegraph.online import LoopStatus
 
@@ -196,7 +197,7 @@ def test_the_online_graph_holds_the_street_and_saves_it(street, tmp_path) -> Non
     assert [r.status for r in back.loops] == [r.status for r in on.loops]
 
 
-def test_eval_loops_counts_the_loops_held_across_the_street(street) -> None:
+def test_eval_loops_counts_the_loops_held_across_the_street(street, tmp_path) -> None:
     """``lc2 eval loops``'s summary: the cross-track loops are counted, and the ones that
     confuse two places of the street count as false loops there."""
     gt, odom = street["gt"], street["odom"]
@@ -212,3 +213,12 @@ def test_eval_loops_counts_the_loops_held_across_the_street(street) -> None:
     # 60 m on is false (the last ones, clamped at the street's end, are nearer)
     assert ev.truth[cross & street["shifted"]].mean() < 0.1
     assert m["n_true_accepted"] < m["n_accepted"]
+    # loops.csv: the street's heading for those, empty for the others
+    write_report(ev, tmp_path / "report")
+    with open(tmp_path / "report" / "loops.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    held = np.array([r["information_street_yaw"] != "" for r in rows])
+    np.testing.assert_array_equal(held, cross)
+    np.testing.assert_allclose([float(r["information_street_yaw"]) for r in rows
+                                if r["information_street_yaw"]],
+                               [d.street_yaw for d in dec if d.cross_track], atol=1e-6)
