@@ -21,11 +21,16 @@ def drive_square(side_m: float = 50.0, step_m: float = 1.0, drift_deg: float = 0
         yaw += np.pi / 2
     poses.append(yaw_matrix(yaw, tuple(p)))
     gt = np.stack(poses)
+    return gt, yaw_drifted(gt, drift_deg)
+
+
+def yaw_drifted(gt: np.ndarray, drift_deg: float) -> np.ndarray:
+    """Odometry of the (N, 4, 4) drive ``gt``: its steps, each turned ``drift_deg`` more."""
     rel = se3_inverse(gt[:-1]) @ gt[1:]
     odom = [gt[0]]
     for r in rel:
         odom.append(odom[-1] @ yaw_matrix(np.radians(drift_deg)) @ r)
-    return gt, np.stack(odom)
+    return np.stack(odom)
 
 
 @pytest.fixture
@@ -39,3 +44,9 @@ def square() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def drive():
     """The square-drive generator itself (for other drift rates)."""
     return drive_square
+
+
+@pytest.fixture(scope="session")
+def yaw_drift():
+    """The odometry generator of the square drive (:func:`yaw_drifted`), for other drives."""
+    return yaw_drifted

@@ -20,7 +20,7 @@ import pytest
 
 from lc2_core.config import PoseGraphConfig
 from lc2_core.evaluation.trajectory_metrics import ate_rmse
-from lc2_core.geometry import se3_inverse, yaw_matrix
+from lc2_core.geometry import yaw_matrix
 from lc2_core.posegraph import GeotagLoop, LoopCandidate, OnlinePoseGraph, build_geotag_graph, solve
 from lc2_core.posegraph.consistency import CROSS_TRACK, odometry_consistency
 from lc2_core.posegraph.evaluate import evaluate_loops, write_report
@@ -32,8 +32,10 @@ OFF = dataclasses.replace(CFG, consistency_cross_track=False)
 STREET_START = 250  # keyframe where the west street begins
 
 
-def _drive(drift_deg: float = 0.012) -> tuple[np.ndarray, np.ndarray]:
-    """Ground truth (1 m steps) and an odometry drifting ``drift_deg`` of heading per metre."""
+@pytest.fixture(scope="module")
+def street(yaw_drift) -> dict:
+    """The drive (1 m steps), its odometry drifting 0.012 deg of heading per metre, and its
+    loops (``shifted``: the false ones)."""
     legs = [(0.0, 150), (math.pi / 2, 100), (math.pi, 400)]
     poses, p = [], np.zeros(3)
     for yaw, n in legs:
@@ -41,21 +43,7 @@ def _drive(drift_deg: float = 0.012) -> tuple[np.ndarray, np.ndarray]:
             poses.append(yaw_matrix(yaw, tuple(p)))
             p = p + np.array([math.cos(yaw), math.sin(yaw), 0.0])
     gt = np.stack(poses)
-    rel = se3_inverse(gt[:-1]) @ gt[1:]
-    odom = [gt[0]]
-    for r in rel:
-        odom.append(odom[-1] @ yaw_matrix(math.radians(drift_deg)) @ r)
-    return gt, np.stack(odom)
-
-
-@pytest.fixture(scope="module")
-def street() -> dict:
-    return _street()
-
-
-def _street() -> dict:
-    """The drive, its odometry and its loops (``shifted``: the false ones)."""
-    gt, odom = _drive()
+    odom = yaw_drift(gt, 0.012)
     rng = np.random.default_rng(4)
     db = np.arange(0, len(gt), 5)
     tags = gt[db, :3, 3] + rng.normal(0, 1.0, (len(db), 3)) * [1, 1, 0]
