@@ -56,7 +56,7 @@ import scipy.linalg
 from scipy.stats import chi2
 
 from lc2_core.config import PoseGraphConfig
-from lc2_core.geometry import path_length, se3_inverse
+from lc2_core.geometry import path_length, se3_inverse, yaw_matrix, yaw_of
 from lc2_core.posegraph.candidates import LoopCandidate
 from lc2_core.posegraph.consistency import CROSS_TRACK, odometry_consistency
 from lc2_core.posegraph.errors import PoseGraphError, UnknownKeyframeError
@@ -237,8 +237,7 @@ def cross_track_edge(edge: LoopEdge, street_yaw: float) -> LoopEdge | None:
     for other edges (a full-pose loop's heading cannot be split so)."""
     if edge.kind != "point" or edge.target_xyz is None:
         return None
-    c, s = math.cos(street_yaw), math.sin(street_yaw)
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    rot = yaw_matrix(street_yaw)[:3, :3]
     var = np.diag(edge.covariance).copy()
     var[0] = FREE_Z_SCALE ** 2 * var[1]
     cov = rot @ np.diag(var) @ rot.T
@@ -1054,7 +1053,7 @@ def _gate_verdicts(lg: LoopGraph, tested: np.ndarray, cfg: PoseGraphConfig
             and int(verdict.ok.sum()) >= cfg.consistency_min_loops):
         t = align_4dof(odom[verdict.ok, :3, 3], targets[verdict.ok],
                        inlier_m=4.0 * cfg.loop_inlier_radius_m)
-        frame = np.full(len(lg.loops), math.atan2(t[1, 0], t[0, 0]))
+        frame = np.full(len(lg.loops), yaw_of(t))
         line = odometry_consistency(odom, path, targets[:, :2], tested, cfg, judge=held,
                                     frame_yaw=frame)
         reason = [line.reason[n] if held[n] else why for n, why in enumerate(reason)]

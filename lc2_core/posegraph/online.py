@@ -89,7 +89,7 @@ import gtsam
 import numpy as np
 
 from lc2_core.config import PoseGraphConfig
-from lc2_core.geometry import path_length, se3_inverse
+from lc2_core.geometry import path_length, se3_inverse, yaw_of
 from lc2_core.io import atomic_open
 from lc2_core.posegraph.candidates import LoopCandidate
 from lc2_core.posegraph.consistency import CROSS_TRACK, odometry_consistency
@@ -854,9 +854,7 @@ class OnlinePoseGraph:
             if key[1]:
                 # the map heading of the odometry frame at the loop, as the estimate has it
                 est = self._isam.calculateEstimatePose3(keyframe_key(rec.keyframe)).matrix()
-                odom = self._odom[rec.keyframe]
-                frame[judge] = (math.atan2(est[1, 0], est[0, 0])
-                                - math.atan2(odom[1, 0], odom[0, 0]))
+                frame[judge] = yaw_of(est) - yaw_of(self._odom[rec.keyframe])
             verdict = odometry_consistency(
                 np.stack([self._odom[r.keyframe] for r in recs]),
                 np.array([self._path[r.keyframe] for r in recs]),
