@@ -285,13 +285,11 @@ def evaluate_run(folder: str | Path, cfg: Config, write: bool = True) -> dict[st
     if gt is not None:
         i, j = associate(kf, gt)
         gt_of_kf = dict(zip(i.tolist(), j.tolist(), strict=True))
-        truth = []
         for r in loops:
             g = gt_of_kf.get(r["keyframe"])
             d = None if g is None else gt.positions[g, :2] - (r["x"], r["y"])
-            truth.append(None if d is None else bool(_loop_error(d, math.nan)
-                                                     <= cfg.demo.loop_true_m))
-            r["true"] = truth[-1]
+            r["true"] = None if d is None else bool(_loop_error(d, math.nan)
+                                                    <= cfg.demo.loop_true_m)
             # what an accepted loop claims: a cross-track one, the position across its street
             r["true_claim"] = None if d is None else bool(
                 _loop_error(d, r["street_yaw"]) <= cfg.demo.loop_true_m)
