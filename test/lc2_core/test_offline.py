@@ -156,6 +156,36 @@ def test_ate_and_association_on_known_trajectories() -> None:
     assert ate(Trajectory(stamps[:2], gt.poses[:2]), gt) is None
 
 
+def test_the_report_judges_a_cross_track_loop_across_its_street(tmp_path: Path) -> None:
+    """Precision of accepted loops: a loop held across an east-west street only (street_yaw
+    0) is true when its geotag lies within ``demo.loop_true_m`` across the street, however
+    far along it; a whole loop by its whole distance."""
+    from lc2_core.config import Config
+    from lc2_core.offline import LOOP_FIELDS
+    from lc2_core.report import evaluate_run, format_report
+    from lc2_core.trajectory import write_tum
+
+    stamps = np.arange(5, dtype=np.float64)
+    traj = Trajectory(stamps, np.stack([yaw_matrix(0.0, (10.0 * i, 0.0, 0.0))
+                                        for i in range(5)]))
+    for name in ("keyframes", "keyframes_corrected", "odom", "corrected", "gt"):
+        write_tum(tmp_path / f"{name}.tum", traj)
+    (tmp_path / "summary.json").write_text("{}")
+    # geotag offsets from the truth: whole 3 m off; across-only 30 m along, 2 m across;
+    # across-only 12 m across (false); whole 30 m along (false)
+    rows = [(1, 3.0, 0.0, ""), (2, 30.0, 2.0, "0.0"), (3, 0.0, 12.0, "0.0"), (4, 30.0, 0.0, "")]
+    with open(tmp_path / "loops.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(LOOP_FIELDS)
+        for kf, dx, dy, street in rows:
+            w.writerow([float(kf), kf, kf, 0, "", 10.0 * kf + dx, dy, 0.0, "", "accepted",
+                        "accepted", "", "", "", "", street])
+    rep = evaluate_run(tmp_path, Config(), write=False)
+    assert rep["accepted"] == 4 and rep["cross_track_accepted"] == 2
+    assert rep["true_accepted"] == 2 and rep["precision"] == pytest.approx(0.5)
+    assert "4 accepted (2 across a street only)" in format_report(rep)
+
+
 def test_a_bag_without_the_input_topics_is_refused(town: dict, real_data: Path) -> None:
     from lc2_core.errors import BagError
     from lc2_core.offline import BagInput, run_offline
