@@ -112,6 +112,18 @@ def _finite(path: str | Path, name: str, a: np.ndarray) -> None:
         raise GraphStateError(f"{path}: {name}: non-finite value (entry {int(np.argmax(bad))})")
 
 
+def _check_decision(path: str | Path, i: int, d: dict[str, Any]) -> None:
+    """Loop ``i``'s saved decision (``LoopDecision.to_dict``): ``accepted`` a bool,
+    ``reason`` a string, the other values numbers or None (NaN), a street heading finite.
+    Unknown keys are left to ``LoopDecision`` itself."""
+    numbers = all(v is None or (isinstance(v, int | float) and not isinstance(v, bool))
+                  for k, v in d.items() if k not in ("accepted", "reason"))
+    street = d.get("street_yaw", 0.0)
+    if not (type(d.get("accepted")) is bool and isinstance(d.get("reason"), str) and numbers
+            and street is not None and math.isfinite(street)):
+        raise GraphStateError(f"{path}: loop {i}: {d!r} is not a saved loop decision")
+
+
 def _rigid(path: str | Path, name: str, poses: np.ndarray) -> None:
     """Finite 4 x 4 rigid transforms (orthonormal right-handed rotation, last row 0 0 0 1)."""
     _finite(path, name, poses)
@@ -168,6 +180,8 @@ def _check_loops(path: str | Path, meta: dict[str, Any], a: dict[str, np.ndarray
         raise GraphStateError(f"{path}: metadata 'decisions' missing or not a list of objects")
     if len(decisions) != m:
         raise GraphStateError(f"{path}: {len(decisions)} loop decisions for {m} loops")
+    for i, d in enumerate(decisions):
+        _check_decision(path, i, d)
     for name in ("loop_stamp", "loop_xyz"):
         _finite(path, name, a[name])
     for name in ("loop_yaw", "loop_distance"):  # NaN means unknown

@@ -192,6 +192,17 @@ def _no_tolerance(a: dict[str, np.ndarray]) -> None:
     _with_meta(a, meta)
 
 
+def _decision(**bad: object) -> Callable[[dict[str, np.ndarray]], None]:
+    """Loop 1's saved decision with ``bad`` values (what ``LoopDecision.to_dict`` never
+    writes: before, they loaded and failed later, when used)."""
+    def tamper(a: dict[str, np.ndarray]) -> None:
+        meta = _meta(a)
+        meta["decisions"][1].update(bad)
+        _with_meta(a, meta)
+    tamper.__name__ = "decision_" + "_".join(bad)
+    return tamper
+
+
 def _meta_not_an_object(a: dict[str, np.ndarray]) -> None:
     a["meta"] = np.frombuffer(b"[1, 2]", dtype=np.uint8)
 
@@ -220,6 +231,12 @@ CASES = [
     (_sigma(float("nan")), "pose_graph.odom_sigma: expected a finite number"),
     (_no_tolerance, "stamp_tolerance_s"),
     (_meta_not_an_object, "metadata is not a JSON object"),
+    (_decision(street_yaw="west"), "loop 1: .* is not a saved loop decision"),
+    (_decision(street_yaw=float("inf")), "loop 1: .* is not a saved loop decision"),
+    (_decision(residual="x"), "loop 1: .* is not a saved loop decision"),
+    (_decision(accepted=1), "loop 1: .* is not a saved loop decision"),
+    (_decision(reason=None), "loop 1: .* is not a saved loop decision"),
+    (_decision(d2=True), "loop 1: .* is not a saved loop decision"),
 ]
 
 
