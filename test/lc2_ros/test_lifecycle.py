@@ -23,6 +23,13 @@ from lc2_ros.lifecycle import managed
 from lc2_ros.pose_graph_node import PoseGraphNode
 
 S = 1_000_000_000
+_TARGET = {Transition.TRANSITION_CONFIGURE: "inactive",
+           Transition.TRANSITION_ACTIVATE: "active",
+           Transition.TRANSITION_DEACTIVATE: "inactive",
+           Transition.TRANSITION_CLEANUP: "unconfigured",
+           Transition.TRANSITION_ACTIVE_SHUTDOWN: "finalized",
+           Transition.TRANSITION_INACTIVE_SHUTDOWN: "finalized",
+           Transition.TRANSITION_UNCONFIGURED_SHUTDOWN: "finalized"}
 
 
 class _Lifecycle:
@@ -35,17 +42,31 @@ class _Lifecycle:
         assert self.change.wait_for_service(timeout_sec=10.0)
         assert self.get.wait_for_service(timeout_sec=10.0)
 
-    def _call(self, client: Any, request: Any) -> Any:
+    def _call(self, client: Any, request: Any, timeout_s: float) -> Any:
+        """The response, or None when none came within ``timeout_s``."""
         future = client.call_async(request)
-        assert self.ros.spin_until(future.done, 30.0)
+        if not self.ros.spin_until(future.done, timeout_s):
+            client.remove_pending_request(future)
+            return None
         return future.result()
 
     def set(self, transition: int) -> bool:
-        return self._call(self.change, ChangeState.Request(
-            transition=Transition(id=transition))).success
+        """Whether the transition succeeded. A response DDS lost (a known race of a service
+        just discovered, seen once on a loaded CI machine) is not re-sent, since the
+        transition ran: the node's state then tells whether it reached the target."""
+        response = self._call(self.change, ChangeState.Request(
+            transition=Transition(id=transition)), 30.0)
+        if response is not None:
+            return bool(response.success)
+        return self.state() == _TARGET[transition]
 
     def state(self) -> str:
-        return self._call(self.get, GetState.Request()).current_state.label
+        """The node's state label; GetState is idempotent, so a lost response is re-asked."""
+        for _ in range(3):
+            response = self._call(self.get, GetState.Request(), 10.0)
+            if response is not None:
+                return str(response.current_state.label)
+        raise AssertionError("get_state: no response in 3 tries of 10 s")
 
 
 def _odom(i: int) -> Odometry:
