@@ -310,7 +310,10 @@ def range_inputs(range_image: np.ndarray, lidar: LidarModel, camera: CameraModel
     dist = _lookup(rng, row_el, fov, unit)  # first guess: the LiDAR sits at the centre
     for _ in range(_PARALLAX_STEPS):
         point = centre + dist[:, None] * unit
-        seen = _lookup(rng, row_el, fov, point)
+        # a ray with no return stays without: its "point" is the camera centre itself, whose
+        # direction from the LiDAR (down, for a camera mounted below it) a wide-FoV LiDAR
+        # sees, and the sky would take the ground's range
+        seen = np.where(dist > 0, _lookup(rng, row_el, fov, point), np.float32(0))
         # the returned surface point, projected back onto the camera ray
         norm = np.maximum(np.linalg.norm(point, axis=1), np.float32(1e-6))
         hit = (seen / norm)[:, None] * point

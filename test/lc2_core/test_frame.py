@@ -93,6 +93,22 @@ def test_camera_mount_height_is_followed() -> None:
     assert abs(first - want) <= 1.5, (first, want)
 
 
+def test_sky_stays_invalid_for_a_wide_lidar_above_the_camera() -> None:
+    """A +-45 deg LiDAR 0.1 m above and behind the camera sees the direction of the camera
+    centre itself (45 deg down): a sky ray must stay without return, not take the range of
+    the ground there (it did: the inputs of two LiDARs agreed at 0.85, not 0.99)."""
+    wide = LidarModel.from_table("os0-like", np.linspace(45.0, -45.0, 64), 1024, 120.0)
+    below = camera_from_config(CameraConfig(width=320, height=256, hfov_deg=90.0,
+                                            extrinsic_xyz_m=[0.1, 0.0, -0.1]))
+    pano = _wall(wide, wide.columns, -5.0)
+    el = row_elevations(wide)
+    pano[el < np.radians(-40.0)] = 1.5  # the ground right below the sensor
+    x = range_inputs(pano, wide, below, FRAME, [0.0])[0]
+    edge = _row_of(np.degrees(np.arctan((10 * np.tan(np.radians(-5.0)) + 0.1) / 9.9)))
+    assert not x[: int(np.floor(edge)) - 1].any()  # sky above the wall's edge
+    assert x[int(np.ceil(edge)) + 1:, 63:65].all()  # the wall below it
+
+
 def test_turned_views_and_pitch() -> None:
     lidar = TABLES["os1-64"]
     pano = _wall(lidar, lidar.columns, -5.0)
