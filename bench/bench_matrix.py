@@ -112,7 +112,10 @@ def run(out: Path = Path("out/matrix"), model: str = "") -> dict[str, Any]:
     doc = json.loads((out / "matrix.json").read_text())
     return {"model": doc["model"],
             "rows": {r["dataset"]: {"model": r["model"], "top1": round(r["top1"], 3),
-                                    "top1pct": round(r["top1pct"], 3)} for r in doc["rows"]}}
+                                    "top1pct": round(r["top1pct"], 3),
+                                    "seq_top1": round(r["seq_top1"], 3),
+                                    "seq_top1pct": round(r["seq_top1pct"], 3)}
+                     for r in doc["rows"]}}
 
 
 def main(argv: list[str] | None = None) -> int:

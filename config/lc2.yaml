@@ -65,6 +65,9 @@
       initial_pose_sigmas: 3.0  # After an initial pose, queries search only geotags within this many of its position sigmas (until the pose graph is localized). [> 0.0]
       initial_pose_min_radius_m: 10.0  # Smallest radius of that search, metres (a tight initial pose must still reach the geotags around it). [>= 0.0]
       initial_pose_max_radius_m: 100.0  # Largest radius of that search, metres; a looser initial pose is searched this far. [> 0.0]
+      sequence_window_m: 100.0  # Rank a LiDAR query's candidates also by the queries behind it, over this much odometry, metres; 0 = by its own view only. [>= 0.0]
+      sequence_candidates: 50  # Candidates of a query's own view that the sequence re-ranks; the top_k returned come from them. [>= 1, <= 1000]
+      sequence_radius_m: 8.0  # A past query matches the database within this of where a candidate puts it, metres (odometry drift, geotag noise, the database's spacing). [> 0.0]
     keyframe:  # Which scans become keyframes.
       distance_m: 1.0  # Travelled distance between keyframes, metres. [>= 0.0]
       time_s: 0.0  # Also a keyframe after this much time, seconds; 0 = distance only. [>= 0.0]

@@ -206,6 +206,14 @@ class RetrievalConfig:
                                           "it).", ge=0.0)
     initial_pose_max_radius_m: float = _p(100.0, "Largest radius of that search, metres; a looser "
                                           "initial pose is searched this far.", gt=0.0)
+    sequence_window_m: float = _p(100.0, "Rank a LiDAR query's candidates also by the queries "
+                                  "behind it, over this much odometry, metres; 0 = by its own "
+                                  "view only.", ge=0.0)
+    sequence_candidates: int = _p(50, "Candidates of a query's own view that the sequence "
+                                  "re-ranks; the top_k returned come from them.", ge=1, le=1000)
+    sequence_radius_m: float = _p(8.0, "A past query matches the database within this of where "
+                                  "a candidate puts it, metres (odometry drift, geotag noise, "
+                                  "the database's spacing).", gt=0.0)
 
 
 @dataclass(frozen=True)

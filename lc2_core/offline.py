@@ -467,8 +467,10 @@ class OfflinePipeline:
         self._range_results(results)
 
     def on_odom(self, ev: OdomEvent) -> None:
-        """A sample into the pose-graph stage, then into the range-image stage."""
+        """A sample into the retrieval stage (for the sequence), the pose-graph stage, then
+        the range-image stage."""
         self.counts["odom"] += 1
+        self.retrieval.on_odom(ev.stamp_ns, ev.pose)
         t0 = time.perf_counter()
         try:
             res = self.graph.on_odom(ev.stamp_ns, ev.pose)
@@ -536,7 +538,7 @@ class OfflinePipeline:
         t0 = time.perf_counter()
         regs = None
         try:
-            found = self.retrieval.query(desc)
+            found = self.retrieval.query(desc, stamp_ns)
             if range_image is not None and self.retrieval.registers:
                 found, regs = self.retrieval.register(found, range_image)
                 for r in regs:

@@ -357,10 +357,36 @@ class RetrievalStage:
     """
 
     def __init__(self, cfg: Config, database: Database | None = None) -> None:
-        self._cfg = cfg
+        from lc2_core.database.sequence import PoseBuffer
+
         self.db = database if database is not None else self.load(cfg)
         self._lidar = lidar_from_config(cfg.sensor)
         self.prior: PositionPrior | None = None
+        self.odometry = PoseBuffer()
+        self._set_config(cfg)
+
+    def _set_config(self, cfg: Config) -> None:
+        """Keep ``cfg``; a new sequence window or crop layout starts the history again."""
+        from lc2_core.database.sequence import SequenceHistory
+        from lc2_core.frame import camera_yaw_deg
+        from lc2_core.model import crop_offsets_deg
+
+        r = cfg.retrieval
+        old = getattr(self, "_cfg", None)
+        self._cfg = cfg
+        if old is not None and (old.retrieval.sequence_window_m, old.retrieval.query_crops,
+                                old.retrieval.query_jitter_deg) == (
+                r.sequence_window_m, r.query_crops, r.query_jitter_deg):
+            return
+        self.history = SequenceHistory(r.sequence_window_m) if r.sequence_window_m > 0 \
+            else None
+        self._view_yaws = np.radians(camera_yaw_deg(camera_from_config(cfg.camera))
+                                     + crop_offsets_deg(r.query_crops, r.query_jitter_deg))
+
+    def on_odom(self, stamp_ns: int, pose: np.ndarray) -> None:
+        """One odometry sample (``T_odom_base``): the sequence finds a query's pose by its
+        stamp among the last ones."""
+        self.odometry.add(stamp_ns, pose)
 
     def set_position_prior(self, xy: np.ndarray | tuple[float, float], cov_xy: np.ndarray
                            ) -> PositionPrior:
@@ -402,10 +428,13 @@ class RetrievalStage:
         return db
 
     def reconfigure(self, cfg: Config, database: Database | None = None) -> None:
-        """Use new retrieval settings and optionally a new database (after a live change)."""
-        self._cfg = cfg
+        """Use new retrieval settings and optionally a new database (after a live change;
+        a new database starts the sequence history again)."""
+        self._set_config(cfg)
         if database is not None:
             self.db = database
+            if self.history is not None:
+                self.history.clear()
 
     @property
     def registers(self) -> bool:
@@ -467,25 +496,44 @@ class RetrievalStage:
 
         return check_queries(descriptor, self.db.dim)
 
-    def query(self, descriptor: np.ndarray) -> list[Candidate]:
+    def query(self, descriptor: np.ndarray, stamp_ns: int | None = None) -> list[Candidate]:
         """Candidates of one query, best first (``retrieval.top_k``,
         ``retrieval.max_distance``).
+
+        A LiDAR query (one row per configured crop) with a stamp whose odometry
+        :meth:`on_odom` holds (within ``keyframe.stamp_tolerance_s``) is ranked by sequence
+        distance over ``retrieval.sequence_window_m`` (:mod:`lc2_core.database.sequence`):
+        the ``sequence_candidates`` nearest by its own view are re-ranked and the first
+        ``top_k`` returned, each with its own descriptor distance.
 
         Args:
             descriptor: (D,), or (C, D) for the C FoV crops of one LiDAR query: each
                 database entry is then ranked by its distance to the nearest crop.
+            stamp_ns: the query's stamp (a LiDAR query's scan stamp); None = no sequence.
 
         Raises:
             DatabaseError: wrong dimension. DescriptorError: as :meth:`check`.
         """
-        from lc2_core.database import best_of_rows, candidates, search
+        from lc2_core.database import SearchResult, best_of_rows, candidates, search
+        from lc2_core.database.sequence import Entries, rerank
 
-        k = self._cfg.retrieval.top_k
+        r = self._cfg.retrieval
+        q = np.asarray(descriptor, dtype=np.float32)
+        pose = None
+        if self.history is not None and stamp_ns is not None and q.ndim == 2 \
+                and q.shape[0] == self._view_yaws.size:
+            pose = self.odometry.at(stamp_ns, int(self._cfg.keyframe.stamp_tolerance_s * 1e9))
+        k = max(r.top_k, r.sequence_candidates) if pose is not None else r.top_k
         p = self.prior
-        result = best_of_rows(search(self.db, np.asarray(descriptor, dtype=np.float32), k,
+        result = best_of_rows(search(self.db, q, k,
                                      prior_xy=None if p is None else np.array([p.x, p.y]),
                                      radius_m=0.0 if p is None else p.radius_m), k)
-        return candidates(self.db, result, 0, self._cfg.retrieval)
+        if pose is not None and self.history is not None:
+            result, _ = rerank(Entries.of(self.db), q, result, self._view_yaws, pose[0], pose[1],
+                            self.history, r.sequence_radius_m)
+            result = SearchResult(result.indices[:, :r.top_k], result.distances[:, :r.top_k])
+            self.history.add(pose[0], pose[1], q)
+        return candidates(self.db, result, 0, r)
 
     def describe(self) -> dict[str, Any]:
         """Size, dimension, modality and encoder of the loaded database (for logs)."""

@@ -34,6 +34,12 @@ graph says it is localized (``lc2/localization_state``), or a ``reset`` / ``relo
 comes on ``lc2/localization_event``. An initial pose while the pose graph is localized does
 not narrow the search (the graph itself judges it).
 
+Sequence: with ``retrieval.sequence_window_m`` > 0 the node also subscribes ``odom``
+(nav_msgs/Odometry, the robot's odometry the other nodes take) and ranks each LiDAR query's
+candidates by the queries behind it as well (:mod:`lc2_core.database.sequence`); a query
+whose stamp has no odometry sample within ``keyframe.stamp_tolerance_s`` is ranked by its
+own view.
+
 Dropped inputs: ``initial_pose_frame`` (an initial pose not in ``nodes.map_frame``),
 ``bad_initial_pose`` (non-finite), ``wrong_encoding``, ``wrong_descriptor_dim``,
 ``bad_descriptor`` (malformed, NaN / inf), ``descriptor_not_unit`` (a row that is not
@@ -50,6 +56,7 @@ from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped
+from nav_msgs.msg import Odometry
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, PointCloud2
 from std_msgs.msg import String
@@ -59,8 +66,16 @@ from lc2_core.config import Config
 from lc2_core.errors import Lc2Error, MessageError
 from lc2_core.msgs import stamp_to_ns
 from lc2_core.pipeline import RetrievalStage
-from lc2_ros.common import InputDropped, Lc2Node, float_image, reliable_qos, run_node, stream_qos
-from lc2_ros.conversions import array_to_cloud, image_to_array, make_header
+from lc2_ros.common import (
+    InputDropped,
+    Lc2Node,
+    float_image,
+    odom_qos,
+    reliable_qos,
+    run_node,
+    stream_qos,
+)
+from lc2_ros.conversions import array_to_cloud, image_to_array, make_header, odometry_to_matrix
 
 __all__ = ["RetrievalNode", "main"]
 
@@ -75,9 +90,9 @@ class RetrievalNode(Lc2Node):
     LIVE_KEYS = frozenset({"database.path", "retrieval.top_k", "retrieval.max_distance"})
 
     NAME = "retrieval_node"
-    # model: the database is checked against its encoder; pose_graph: loop_top_k, which
-    # candidates are registered
-    SECTIONS = ("model", "database", "sensor", "camera", "retrieval", "registration",
+    # model: the database is checked against its encoder; keyframe: stamp_tolerance_s, a
+    # query's odometry; pose_graph: loop_top_k, which candidates are registered
+    SECTIONS = ("model", "database", "sensor", "camera", "retrieval", "keyframe", "registration",
                 "pose_graph", "nodes")
 
     def configure(self) -> None:
@@ -95,6 +110,10 @@ class RetrievalNode(Lc2Node):
                                       "structure (build it from a dataset folder): loops are "
                                       "not registered")
         self.subscribe(Image, "lc2/descriptor", self._on_descriptor, qos, "bad_descriptor")
+        if self.cfg.retrieval.sequence_window_m > 0:
+            # the odometry places a query's past queries (retrieval.sequence_window_m)
+            self.subscribe(Odometry, "odom", self._on_odom, odom_qos(self.cfg.nodes),
+                           "bad_odometry", timed=False)
         self._graph_state = ""
         # the control topics steer the search: they stay out of the latency figures
         self.subscribe(PoseWithCovarianceStamped, "/initialpose", self._on_initial_pose,
@@ -167,6 +186,9 @@ class RetrievalNode(Lc2Node):
             self.diag.set_value("search_radius_m", "0")
             self.get_logger().info(f"{why}: retrieval searches the whole database again")
 
+    def _on_odom(self, msg: Odometry) -> None:
+        self.stage.on_odom(stamp_to_ns(msg.header.stamp), odometry_to_matrix(msg))
+
     def _on_descriptor(self, msg: Image) -> None:
         if msg.encoding != "32FC1":
             raise InputDropped("wrong_encoding", f"descriptor must be 32FC1, got "
@@ -191,7 +213,7 @@ class RetrievalNode(Lc2Node):
 
     def _answer(self, stamp: Any, desc: np.ndarray, range_image: np.ndarray | None) -> None:
         """Query, register when the range image is at hand, publish the table."""
-        found = self.stage.query(desc)
+        found = self.stage.query(desc, stamp_to_ns(stamp))
         regs = None
         if self.stage.registers:
             if range_image is None:

@@ -76,7 +76,7 @@ def run_recall(args: argparse.Namespace) -> int:
     """Run the benchmark, write the JSON and plots (and ``--table``), print a table."""
     from lc2_core.config import load_config
     from lc2_core.dataset import open_dataset
-    from lc2_core.evaluation.benchmark import run_benchmark
+    from lc2_core.evaluation.benchmark import SequenceRanking, run_benchmark
     from lc2_core.io import atomic_write_json
     from lc2_core.model import load_model
 
@@ -94,7 +94,8 @@ def run_recall(args: argparse.Namespace) -> int:
                           batch_size=cfg.eval.batch_size,
                           crops=cfg.retrieval.query_crops,
                           jitter_deg=cfg.retrieval.query_jitter_deg,
-                          scancontext=not args.no_scancontext, plot_dir=plots)
+                          scancontext=not args.no_scancontext,
+                          sequence=SequenceRanking.of(cfg.retrieval), plot_dir=plots)
     doc = bench.to_json(float(args.threshold))
     atomic_write_json(args.json, doc)
     print(f"database {args.db_session} ({model.name}), queries {args.query_session}:")

@@ -45,6 +45,7 @@ def run_matrix_cmd(args: argparse.Namespace) -> int:
     """Run every dataset, write JSON / Markdown / PNG, print the table."""
     from lc2_core.config import load_config
     from lc2_core.dataset import open_dataset
+    from lc2_core.evaluation.benchmark import SequenceRanking
     from lc2_core.evaluation.matrix import matrix_json, matrix_markdown, plot_matrix, run_matrix
     from lc2_core.io import atomic_write_json, atomic_write_text
     from lc2_core.model import load_model, model_path
@@ -63,7 +64,8 @@ def run_matrix_cmd(args: argparse.Namespace) -> int:
     rows = run_matrix(datasets, model_for, db_session=args.db_session, query_sessions=queries,
                       threshold_m=args.threshold, crops=cfg.retrieval.query_crops,
                       jitter_deg=cfg.retrieval.query_jitter_deg,
-                      batch_size=cfg.eval.batch_size, progress=not args.quiet)
+                      batch_size=cfg.eval.batch_size, sequence=SequenceRanking.of(cfg.retrieval),
+                      progress=not args.quiet)
     models = list(loaded.values())
     atomic_write_json(args.json, matrix_json(rows, models))
     table = matrix_markdown(rows, models)

@@ -33,6 +33,7 @@ import datetime as _dt
 import fcntl
 import hashlib
 import io
+import itertools
 import json
 import logging
 import math
@@ -73,6 +74,7 @@ __all__ = [
     "camera_record",
     "check_camera",
     "create_database",
+    "flat_hits",
     "load_database",
     "read_manifest",
     "store_index",
@@ -631,12 +633,28 @@ class Database:
     def within_radius(self, xy: np.ndarray, radius_m: float) -> np.ndarray:
         """Sorted indices of entries whose horizontal geotag lies within ``radius_m`` of
         ``xy`` (map frame). Horizontal only: geotag altitude is the noisiest coordinate."""
+        return np.sort(self.within_radius_of_points(
+            np.asarray(xy, dtype=np.float64)[None, :2], radius_m)[1])
+
+    def within_radius_of_points(self, points: np.ndarray, radius_m: float
+                                ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`within_radius` of each of (K, 2) map points, in one tree query, flat:
+        ``(counts (K,), entries)``, the entries of point k after those of the points before
+        it (each point's in no particular order)."""
         if self._tree is None:
             from scipy.spatial import cKDTree
 
             self._tree = cKDTree(self.xyz[:, :2])
-        hits = self._tree.query_ball_point(np.asarray(xy, dtype=np.float64)[:2], radius_m)
-        return np.asarray(sorted(hits), dtype=np.int64)
+        return flat_hits(self._tree.query_ball_point(
+            np.asarray(points, dtype=np.float64).reshape(-1, 2), radius_m))
+
+
+def flat_hits(hits: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A KD-tree's per-point hit lists as ``(counts, entries)`` int64 arrays."""
+    counts = np.fromiter(map(len, hits), dtype=np.int64, count=len(hits))
+    entries = np.fromiter(itertools.chain.from_iterable(hits), dtype=np.int64,
+                          count=int(counts.sum()))
+    return counts, entries
 
 
 def _load_part(path: Path, man: Mapping[str, Any], part: Mapping[str, Any], verify: bool

@@ -8,6 +8,9 @@ through its best-matching crop, as the relocalizer queries). Scenario ``Q-D`` re
 database views of modality D for query views of modality Q: 2D-2D, 3D-3D, 2D-3D and 3D-2D
 (LiDAR queries against the camera database: the relocalization setting). A learning-free
 Scan Context baseline on the full range panoramas gives 3D-3D without training.
+``3D-2D sequence`` ranks each LiDAR query's first candidates by the queries behind it as
+well, with the query session's odometry (:mod:`lc2_core.database.sequence`), as the
+retrieval node does with ``retrieval.sequence_window_m``.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from lc2_core.config import RetrievalConfig
 from lc2_core.dataset import Dataset
 from lc2_core.evaluation.recall import RecallResult, plot_curves, recall_from_distances
 from lc2_core.evaluation.scancontext import scan_context, scan_context_distances
@@ -27,13 +31,32 @@ from lc2_core.model.encoder import LC2Model
 from lc2_core.model.errors import EvaluationError
 from lc2_core.train.data import Places, load_places
 
-__all__ = ["SCENARIOS", "Benchmark", "direction_masks", "run_benchmark", "scenario_distances"]
+__all__ = ["SCENARIOS", "SEQUENCE", "Benchmark", "SequenceRanking", "direction_masks",
+           "run_benchmark", "scenario_distances", "sequence_scenario"]
 
 log = logging.getLogger(__name__)
 #: scenario -> (query modality, database modality)
 SCENARIOS = {"2D-2D": ("2D", "2D"), "3D-3D": ("3D", "3D"), "2D-3D": ("2D", "3D"),
              "3D-2D": ("3D", "2D")}
 SCANCONTEXT = "3D-3D Scan Context"
+SEQUENCE = "3D-2D sequence"
+
+
+@dataclass(frozen=True)
+class SequenceRanking:
+    """The sequence ranking's settings (``retrieval.sequence_*``)."""
+
+    window_m: float = 100.0
+    radius_m: float = 8.0
+    candidates: int = 50
+
+    @staticmethod
+    def of(cfg: RetrievalConfig) -> SequenceRanking | None:
+        """The configured settings; None when ``sequence_window_m`` is 0 (off)."""
+        if cfg.sequence_window_m <= 0:
+            return None
+        return SequenceRanking(cfg.sequence_window_m, cfg.sequence_radius_m,
+                               cfg.sequence_candidates)
 
 
 @dataclass(frozen=True)
@@ -122,6 +145,48 @@ def scenario_distances(query: np.ndarray, database: np.ndarray, q_mod: str,
     return crop_distances(query, database[:, 0])[0]
 
 
+def sequence_scenario(query: np.ndarray, database: np.ndarray, db_xy: np.ndarray,
+                      db_yaw: np.ndarray, odom: np.ndarray, view_yaws: np.ndarray,
+                      seq: SequenceRanking) -> np.ndarray:
+    """(Q, N) distances of ``3D-2D sequence``: each query's ``seq.candidates`` nearest
+    entries by its own view, re-ranked by sequence distance (the other entries after them).
+
+    Args:
+        query: (Q, C, D) crop descriptors of the queries, in time order.
+        database: (N, D) camera descriptors; db_xy (N, 2) positions, db_yaw (N,) headings.
+        odom: (Q, 4, 4) the queries' odometry poses.
+        view_yaws: (C,) the crops' viewing yaws in the LiDAR frame, rad.
+        seq: the settings.
+    """
+    from scipy.spatial import cKDTree
+
+    from lc2_core.database.search import SearchResult
+    from lc2_core.database.sequence import Entries, SequenceHistory, rerank
+    from lc2_core.database.store import flat_hits
+    from lc2_core.geometry import yaw_of
+
+    tree = cKDTree(np.asarray(db_xy, dtype=np.float64))
+
+    def near(points: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+        return flat_hits(tree.query_ball_point(points, radius_m))
+
+    entries = Entries(np.asarray(database, np.float32), np.asarray(db_xy, np.float64),
+                      np.asarray(db_yaw, np.float64), near)
+    dist = crop_distances(query, database)[0]
+    out = dist + 4.0  # unit descriptors are at most 2 apart: the pool ranks first
+    history = SequenceHistory(seq.window_m)
+    k = min(seq.candidates, dist.shape[1])
+    yaws = yaw_of(np.asarray(odom))
+    for i in range(dist.shape[0]):
+        pool = np.argsort(dist[i], kind="stable")[:k]
+        found, score = rerank(entries, query[i], SearchResult(
+            pool[None], dist[i, pool][None].astype(np.float32)), view_yaws,
+            odom[i, :2, 3], float(yaws[i]), history, seq.radius_m)
+        out[i, found.indices[0]] = score
+        history.add(odom[i, :2, 3], float(yaws[i]), query[i])
+    return out
+
+
 def _scan_contexts(ds: Dataset, session: str, places: Places) -> np.ndarray:
     s = ds.session(session)
     return np.stack([scan_context(np.asarray(s.range_images[i], dtype=np.float32), ds.lidar)
@@ -131,6 +196,7 @@ def _scan_contexts(ds: Dataset, session: str, places: Places) -> np.ndarray:
 def run_benchmark(ds: Dataset, model: LC2Model, db_session: str, query_session: str, *,
                   thresholds_m: list[float], max_n: int = 25, batch_size: int = 32,
                   crops: int = 2, jitter_deg: float = 0.0, scancontext: bool = True,
+                  sequence: SequenceRanking | None = None,
                   plot_dir: str | Path | None = None, progress: bool = True) -> Benchmark:
     """Encode both sessions and compute the metrics of every scenario and threshold.
 
@@ -144,6 +210,8 @@ def run_benchmark(ds: Dataset, model: LC2Model, db_session: str, query_session: 
         crops: FoV crops per LiDAR panorama; a 3D view meets another through its best crop
             (1 = only the crop at the camera yaw); ``jitter_deg`` adds each at +- that yaw.
         scancontext: also run the Scan Context 3D-3D baseline.
+        sequence: also rank 3D-2D by sequence (:data:`SEQUENCE`, with the query session's
+            odometry); None = not.
         plot_dir: write ``recall_<db>_<query>_<th>m.png`` there (None = no plots).
         progress: progress bars while preparing inputs.
 
@@ -167,6 +235,11 @@ def run_benchmark(ds: Dataset, model: LC2Model, db_session: str, query_session: 
                                          _scan_contexts(ds, db_session, db))
     dists = {name: scenario_distances(qv[qm][0], dbv[dm][0], qm, dm)
              for name, (qm, dm) in SCENARIOS.items()}
+    seq_dist = None
+    if sequence is not None:
+        odom = ds.session(query_session).odom.poses[q.scan]
+        seq_dist = sequence_scenario(qv["3D"][0], dbv["2D"][0], db.cam_xy, db.cam_yaw, odom,
+                                     np.radians(q.camera_yaw_deg + q.crop_yaw_deg), sequence)
     masks = {k: m for k, m in direction_masks(q, db).items() if m.any()}
     results: dict[float, dict[str, RecallResult]] = {}
     by_direction: dict[float, dict[str, dict[str, RecallResult]]] = {}
@@ -180,6 +253,9 @@ def run_benchmark(ds: Dataset, model: LC2Model, db_session: str, query_session: 
         for name, (qm, dm) in SCENARIOS.items():
             res[name] = recall_from_distances(dists[name], dbv[dm][1], qv[qm][1], float(th),
                                               max_n)
+        if seq_dist is not None:
+            res[SEQUENCE] = recall_from_distances(seq_dist, db.cam_xy, q.lidar_xy, float(th),
+                                                  max_n)
         if sc_dist is not None:
             res[SCANCONTEXT] = recall_from_distances(sc_dist, db.lidar_xy, q.lidar_xy,
                                                      float(th), max_n)

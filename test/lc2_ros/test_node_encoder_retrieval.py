@@ -351,3 +351,57 @@ def test_nodes_refuse_sparse_images_and_non_unit_descriptors(
     ranges.publish(array_to_image(_range_image(), make_header(2 * S, "os_lidar"), "32FC1"))
     assert ros.spin_until(lambda: len(out) == 1)
     assert out[0].width == Config().retrieval.top_k
+
+
+def test_retrieval_node_ranks_lidar_queries_by_sequence_as_the_stage(
+        ros: Any, tmp_path: Path, tiny_model_dir: Path) -> None:
+    """With odometry on ``odom`` the node ranks a LiDAR query by the queries behind it
+    (lc2_core.database.sequence) and answers as the stage fed the same odometry; the last
+    query's own view prefers a look-alike 46 m back, the sequence its own place."""
+    from nav_msgs.msg import Odometry
+
+    from lc2_core.database import EncoderInfo, PartData, create_database
+    from lc2_core.geometry import yaw_matrix
+    from lc2_core.model import load_model
+    from lc2_ros.conversions import matrix_to_odometry
+
+    rng = np.random.default_rng(2)
+
+    def unit(v: np.ndarray) -> np.ndarray:
+        return (v / np.linalg.norm(v, axis=-1, keepdims=True)).astype(np.float32)
+
+    # 40 distinct places 2 m apart along x, cameras looking east (the untrained tiny model's
+    # own descriptors are all alike)
+    desc = unit(rng.normal(size=(40, 64)))
+    geo = np.zeros((40, 8))
+    geo[:, 0], geo[:, 4], geo[:, 5] = np.arange(40.0), 2.0 * np.arange(40.0), 1.0
+    db_path = tmp_path / "db"
+    create_database(db_path, PartData("day", "test", desc, geo, [f"img{i}" for i in range(40)]),
+                    EncoderInfo.of(load_model(tiny_model_dir), "disparity"), None)
+    # a radius off the 2 m lattice of places and trail points (no ties at its edge)
+    over = {"retrieval.top_k": 3, "retrieval.sequence_radius_m": 7.0}
+    node = ros.add(RetrievalNode(context=ros.context, namespace=ros.ns, parameter_overrides=_params(
+        tiny_model_dir, db_path, **over)))
+    out = ros.collect(PointCloud2, "lc2/loop_candidates")
+    odom = ros.publisher(Odometry, "odom")
+    pub = ros.publisher(Image, "lc2/descriptor")
+
+    places = list(range(10, 29, 3))  # entries 2 m apart: the robot drives 6 m per query
+    queries = [unit(np.stack([desc[i] + 0.02 * rng.normal(size=64), rng.normal(size=64)]))
+               for i in places]
+    queries[-1] = unit(np.stack([0.6 * desc[5] + 0.4 * desc[28], rng.normal(size=64)]))
+    shift = yaw_matrix(0.7, (-30.0, 12.0, 0.0))  # the odometry started elsewhere
+    cfg = dataclasses.replace(_cfg(tiny_model_dir, db_path), retrieval=dataclasses.replace(
+        Config().retrieval, top_k=3, sequence_radius_m=7.0))
+    ref, own = RetrievalStage(cfg), RetrievalStage(cfg)
+    for k, (i, q) in enumerate(zip(places, queries, strict=True)):
+        stamp = (20 + k) * S
+        pose = shift @ yaw_matrix(0.0, (2.0 * i, 1.0, 0.0))
+        odom.publish(matrix_to_odometry(pose, make_header(stamp, "odom"), "base_link"))
+        assert ros.spin_until(lambda s=stamp: node.stage.odometry.at(s, 1) is not None)
+        pub.publish(array_to_image(q, make_header(stamp, "os_lidar"), "32FC1"))
+        assert ros.spin_until(lambda k=k: len(out) == k + 1)
+        ref.on_odom(stamp, pose)
+        expected = [c.db_index for c in ref.query(q, stamp)]
+        assert list(cloud_to_array(out[k])["db_index"]) == expected
+    assert expected[0] == 28 and own.query(queries[-1])[0].db_index == 5

@@ -181,6 +181,7 @@ def _same_as_offline(setup: dict[str, Any], scans: list[np.ndarray], odo: list[n
         stamp = T0 + i * S // 10
         xyz = np.stack([scan[c] for c in "xyz"], 1)
         offline += ri.on_scan(stamp, xyz, None, "os_lidar") + ri.on_odom(stamp, pose)
+        ret.on_odom(stamp, pose)  # the retrieval node takes the odometry too (sequence)
     online = sorted(images, key=lambda m: stamp_to_ns(m.header.stamp))
     assert [r.scan_stamp_ns for r in offline] == [stamp_to_ns(m.header.stamp) for m in online]
     for res, img in zip(offline, online, strict=True):
@@ -190,4 +191,5 @@ def _same_as_offline(setup: dict[str, Any], scans: list[np.ndarray], odo: list[n
     for res in offline:
         d = enc.encode_range(res.image)
         np.testing.assert_allclose(by_stamp[res.scan_stamp_ns], d, atol=1e-6)
-        assert [c.db_index for c in ret.query(d)] == list(table[res.scan_stamp_ns]["db_index"])
+        assert [c.db_index for c in ret.query(d, res.scan_stamp_ns)] == list(
+            table[res.scan_stamp_ns]["db_index"])

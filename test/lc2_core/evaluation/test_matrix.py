@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -10,6 +11,7 @@ import pytest
 from lc2_core.cli.main import main
 from lc2_core.config import Config, ModelConfig, TrainConfig
 from lc2_core.dataset import open_dataset
+from lc2_core.evaluation.benchmark import SequenceRanking
 from lc2_core.evaluation.matrix import matrix_markdown, run_matrix
 from lc2_core.model.errors import EvaluationError
 from lc2_core.train.trainer import train
@@ -37,8 +39,12 @@ def test_matrix_rows_and_table(town_and_model: tuple[Path, Path]) -> None:
     r = rows[0]
     assert (r.sensor, r.beams, r.route, r.seed) == ("tiny16", 16, "recorded", -1)
     assert r.n_queries == 24 and 0.0 <= r.top1 <= r.top1pct <= 1.0
+    assert math.isnan(r.seq_top1)  # no sequence asked for
     table = matrix_markdown(rows, [model])
-    assert "| tiny | tiny16 | 16 | +16.0 / -16.0 |" in table
+    assert "| tiny | tiny16 | 16 | +16.0 / -16.0 |" in table and " | - | - | 24 |" in table
+    seq = run_matrix([open_dataset(town)], model, db_session="day2", query_sessions=["night"],
+                     sequence=SequenceRanking(window_m=30.0), progress=False)[0]
+    assert 0.0 <= seq.seq_top1 <= seq.seq_top1pct <= 1.0 and seq.top1 == rows[1].top1
     with pytest.raises(EvaluationError, match="no query session"):
         run_matrix([open_dataset(town)], model, db_session="day2",
                    query_sessions=["day2"], progress=False)
@@ -53,6 +59,7 @@ def test_matrix_cli_writes_json_markdown_and_png(town_and_model: tuple[Path, Pat
                  "--quiet"]) == 0
     doc = json.loads(out.read_text())
     assert doc["model"] and [row["query_session"] for row in doc["rows"]] == ["night"]
+    assert 0.0 <= doc["rows"][0]["seq_top1"] <= 1.0  # retrieval.sequence_window_m is on
     assert out.with_suffix(".md").read_text().startswith("3D-2D at 25 m")
     assert out.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(SystemExit) as exc:
