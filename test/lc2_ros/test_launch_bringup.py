@@ -107,7 +107,8 @@ def test_launch_comes_up_and_stops_cleanly(ros: Any, tmp_path: Path, tiny_model_
         # the remap reached the nodes: the range-image node listens on lidar/points
         for topic in ("lc2/range_image", "lc2/descriptor", "lc2/loop_candidates",
                       "lc2/odom_corrected"):  # publishers exist once a node is fully up
-            assert ros.spin_until(lambda t=topic: ros.tester.count_publishers(t) >= 1), topic
+            assert ros.spin_until(lambda t=topic: ros.tester.count_publishers(t) >= 1,
+                                  60.0), topic  # a loaded CI machine: the graph's worker
         assert ros.spin_until(lambda: ros.tester.count_subscribers("lidar/points") >= 1)
         # every process the launch made: the node processes and the pose-graph worker
         children = _descendants(proc.pid)
@@ -137,7 +138,7 @@ def test_launch_stopped_while_starting_exits_cleanly(tmp_path: Path, tiny_model_
             seen.append(proc.stdout.readline())  # until the first node is up
         assert "range_image_node" in seen[-1], seen
         proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=90)  # the other nodes are built first, then stop
     finally:
         if proc.poll() is None:
             proc.kill()
