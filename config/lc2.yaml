@@ -68,6 +68,7 @@
       sequence_window_m: 100.0  # Rank a LiDAR query's candidates also by the queries behind it, over this much odometry, metres; 0 = by its own view only. [>= 0.0]
       sequence_candidates: 50  # Candidates of a query's own view that the sequence re-ranks; the top_k returned come from them. [>= 1, <= 1000]
       sequence_radius_m: 8.0  # A past query matches the database within this of where a candidate puts it, metres (odometry drift, geotag noise, the database's spacing). [> 0.0]
+      sequence_heading_deg: 0.0  # Also lay the best candidates' trails this many degrees either side of their crops' headings (10 helps weak views, see docs); 0 = not. [>= 0.0, <= 45.0]
     keyframe:  # Which scans become keyframes.
       distance_m: 1.0  # Travelled distance between keyframes, metres. [>= 0.0]
       time_s: 0.0  # Also a keyframe after this much time, seconds; 0 = distance only. [>= 0.0]

@@ -214,6 +214,9 @@ class RetrievalConfig:
     sequence_radius_m: float = _p(8.0, "A past query matches the database within this of where "
                                   "a candidate puts it, metres (odometry drift, geotag noise, "
                                   "the database's spacing).", gt=0.0)
+    sequence_heading_deg: float = _p(0.0, "Also lay the best candidates' trails this many "
+                                     "degrees either side of their crops' headings (10 helps "
+                                     "weak views, see docs); 0 = not.", ge=0.0, le=45.0)
 
 
 @dataclass(frozen=True)

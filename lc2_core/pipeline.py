@@ -530,7 +530,7 @@ class RetrievalStage:
                                      radius_m=0.0 if p is None else p.radius_m), k)
         if pose is not None and self.history is not None:
             result, _ = rerank(Entries.of(self.db), q, result, self._view_yaws, pose[0], pose[1],
-                            self.history, r.sequence_radius_m)
+                            self.history, r.sequence_radius_m, r.sequence_heading_deg)
             result = SearchResult(result.indices[:, :r.top_k], result.distances[:, :r.top_k])
             self.history.add(pose[0], pose[1], q)
         return candidates(self.db, result, 0, r)

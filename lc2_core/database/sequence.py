@@ -7,13 +7,21 @@ this one. A candidate, with the heading that its matching crop implies, puts tho
 at known places in the map: if the database also matches them there, the candidate is
 probably right; a look-alike elsewhere seldom has a look-alike trail behind it.
 
-For a query with candidates ``m`` (geotag ``p_m``, camera heading ``psi_m``, matched
-through the query crop at yaw ``c_m`` in the LiDAR frame) the robot's heading would be
-``theta_m = psi_m - c_m``; a past query at ``o_j`` in this query's odometry frame would lie
-at ``p_m + R(theta_m) o_j``. Its distance there is the smallest distance between its crops
-and the database entries within ``radius_m`` of that point (``miss`` where there are none).
-The sequence distance is the mean of the candidate's own distance and those of the past
-queries: the candidates are re-ranked by it, best first.
+For a query with candidates ``m`` (geotag ``p_m``, camera heading ``psi_m``), seen through
+the query crop at yaw ``c`` in the LiDAR frame, the robot's heading would be
+``theta = psi_m - c``; a past query at ``o_j`` in this query's odometry frame would lie at
+``p_m + R(theta) o_j``. Its distance there is the smallest distance between its crops and
+the :data:`NEAREST` database entries nearest that point within ``radius_m`` (``miss`` where
+there are none). The sequence distance of one heading is the mean of the candidate's own
+distance through that crop and those of the past queries.
+
+Every crop gives a heading, and each is also tried ``heading_deg`` either side: a weak view
+often matches the image behind the robot through the crop ahead (a straight street looks
+alike both ways), and a database camera looks a few degrees off the query's crop (lanes,
+bends, the turn at a corner), which lays a 100 m trail 10-20 m beside the database. The
+turned headings are tried for the :data:`REFINE` best candidates by their crops' headings
+only (each heading costs a trail). A candidate's sequence distance is its best over its
+headings; the candidates are re-ranked by it, best first.
 
 The rank changes, the descriptor distance each candidate reports does not. The sequence
 uses odometry over ``window_m`` only (a few per cent drift over 100 m moves the trail by a
@@ -31,16 +39,24 @@ from lc2_core.database.errors import DatabaseError
 from lc2_core.database.search import SearchResult, similarity_to_distance
 from lc2_core.database.store import Database
 
-__all__ = ["Entries", "PastQuery", "PoseBuffer", "SequenceHistory", "rerank", "sequence_distances",
-           "trail_points"]
+__all__ = ["NEAREST", "REFINE", "Entries", "PastQuery", "PoseBuffer", "SequenceHistory", "rerank",
+           "sequence_distances", "trail_points"]
+
+#: Database entries a trail point is matched against: the nearest within the radius (one
+#: pass of a street at 5 m spacing has 3-4 within 8 m; a street driven both ways or a
+#: corner more).
+NEAREST = 16
+#: Candidates, the best by their crops' headings, whose trails are also laid turned by
+#: ``heading_deg`` (a turned trail costs as much as the candidate's first two).
+REFINE = 10
 
 #: Distances of every past query to some database entries: (n,) entries -> (J, n)
 #: distances (each entry at its best over a past query's crops).
 PastDistance = Callable[[np.ndarray], np.ndarray]
-#: Database entries near points: (K, 2) map points, radius m -> ``(counts (K,), entries)``,
-#: the entries of point k after those of the points before it
-#: (:meth:`~lc2_core.database.store.Database.within_radius_of_points`).
-Near = Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray]]
+#: Database entries near points: (P, 2) map points, radius m -> (P, K) indices of the
+#: entries nearest each within the radius, -1 where there are fewer
+#: (:meth:`~lc2_core.database.store.Database.nearest_within`).
+Near = Callable[[np.ndarray, float], np.ndarray]
 
 
 def _rotation(theta: np.ndarray) -> np.ndarray:
@@ -79,15 +95,17 @@ def sequence_distances(first: np.ndarray, cand_xy: np.ndarray, heading: np.ndarr
     m, j = first.shape[0], np.asarray(offsets).shape[0]
     if m == 0 or j == 0:
         return first.copy()
-    counts, entry = near(trail_points(cand_xy, heading, offsets).reshape(-1, 2), radius_m)
-    best = np.full(m * j, float(miss))  # point (candidate i, past query k) at i * j + k
-    if entry.size:
-        point = np.repeat(np.arange(m * j), counts)
-        union, slot = np.unique(entry, return_inverse=True)
+    idx = np.asarray(near(trail_points(cand_xy, heading, offsets).reshape(-1, 2), radius_m))
+    found = idx >= 0  # (M * J, K): point (candidate i, past query k) at row i * j + k
+    best = np.full(m * j, float(miss))
+    if found.any():
+        union, slot = np.unique(idx[found], return_inverse=True)
         d = np.asarray(past_distance(union), dtype=np.float64)  # (J, U)
-        best[:] = np.inf
-        np.minimum.at(best, point, d[point % j, slot])
-        best[counts == 0] = miss
+        past = np.broadcast_to((np.arange(m * j) % j)[:, None], idx.shape)[found]
+        at = np.full(idx.shape, np.inf)
+        at[found] = d[past, slot]
+        hit = found.any(1)
+        best[hit] = at[hit].min(1)
     return (first + best.reshape(m, j).sum(1)) / (j + 1)
 
 
@@ -207,7 +225,8 @@ class Entries:
     Attributes:
         descriptors: (N, D) unit descriptors.
         xy: (N, 2) geotag positions, map frame; yaw: (N,) camera viewing headings, rad.
-        near: entries within a radius of map points (:meth:`Database.within_radius_of_points`).
+        near: the entries nearest map points within a radius
+            (:meth:`Database.nearest_within` with :data:`NEAREST`).
     """
 
     descriptors: np.ndarray
@@ -219,12 +238,12 @@ class Entries:
     def of(db: Database) -> Entries:
         """A loaded database's entries (its geotag columns x, y and yaw)."""
         return Entries(db.descriptors, db.geotags[:, 4:6], db.geotags[:, 7],
-                       db.within_radius_of_points)
+                       lambda points, radius_m: db.nearest_within(points, radius_m, NEAREST))
 
 
 def rerank(entries: Entries, query: np.ndarray, pool: SearchResult, view_yaws: np.ndarray,
-           xy: np.ndarray, yaw: float, history: SequenceHistory, radius_m: float
-           ) -> tuple[SearchResult, np.ndarray]:
+           xy: np.ndarray, yaw: float, history: SequenceHistory, radius_m: float,
+           heading_deg: float = 0.0) -> tuple[SearchResult, np.ndarray]:
     """One query's candidate pool re-ranked by sequence distance (module docstring).
 
     Args:
@@ -235,6 +254,8 @@ def rerank(entries: Entries, query: np.ndarray, pool: SearchResult, view_yaws: n
         xy, yaw: the query's odometry pose.
         history: the queries behind it (not yet holding this one).
         radius_m: see :func:`sequence_distances`.
+        heading_deg: each crop's heading is also tried this far either side (0 = not), for
+            the :data:`REFINE` best candidates by their crops' headings.
 
     Returns:
         ``(result, sequence)``: the pool's entries by sequence distance (ties by their own
@@ -248,16 +269,26 @@ def rerank(entries: Entries, query: np.ndarray, pool: SearchResult, view_yaws: n
     if ids.size < 2 or not past or not np.all(np.isfinite(entries.yaw[ids])):
         return pool, pool.distances[0].astype(np.float64)
     q = np.asarray(query, dtype=np.float32).reshape(len(view_yaws), -1)
-    best_view = (q @ entries.descriptors[ids].T).argmax(0)  # each entry's best crop
-    heading = entries.yaw[ids] - np.asarray(view_yaws, dtype=np.float64)[best_view]
-
+    through = similarity_to_distance(q @ entries.descriptors[ids].T).astype(np.float64)
     views = np.stack([p.descriptors for p in past])  # (J, C, D)
 
     def past_distance(near: np.ndarray) -> np.ndarray:
         return similarity_to_distance((views @ entries.descriptors[near].T).max(1))
 
-    seq = sequence_distances(own, entries.xy[ids], heading, offsets, past_distance,
-                             entries.near, radius_m=radius_m, miss=float(own.max()))
+    def best(sub: np.ndarray, turn: float) -> np.ndarray:
+        """(len(sub),) the best sequence distance of candidates ``sub`` over every crop's
+        heading turned by ``turn`` rad."""
+        heading = entries.yaw[ids[sub]][None] - (np.asarray(view_yaws, np.float64) + turn)[:, None]
+        return sequence_distances(
+            through[:, sub].reshape(-1), np.tile(entries.xy[ids[sub]], (len(view_yaws), 1)),
+            heading.reshape(-1), offsets, past_distance, entries.near, radius_m=radius_m,
+            miss=float(own.max())).reshape(len(view_yaws), -1).min(0)
+
+    seq = best(np.arange(ids.size), 0.0)
+    if heading_deg > 0:  # the turned headings for the best few only: each costs a trail
+        top = np.argsort(seq, kind="stable")[:REFINE]
+        seq[top] = np.minimum(seq[top], np.minimum(best(top, np.radians(heading_deg)),
+                                                   best(top, -np.radians(heading_deg))))
     order = np.lexsort((own, seq))
     out_i, out_d = pool.indices.copy(), pool.distances.copy()
     out_i[0, :ids.size], out_d[0, :ids.size] = ids[order], own[order]

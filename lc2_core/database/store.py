@@ -33,7 +33,6 @@ import datetime as _dt
 import fcntl
 import hashlib
 import io
-import itertools
 import json
 import logging
 import math
@@ -74,8 +73,8 @@ __all__ = [
     "camera_record",
     "check_camera",
     "create_database",
-    "flat_hits",
     "load_database",
+    "nearest_within",
     "read_manifest",
     "store_index",
     "verify_database",
@@ -633,28 +632,35 @@ class Database:
     def within_radius(self, xy: np.ndarray, radius_m: float) -> np.ndarray:
         """Sorted indices of entries whose horizontal geotag lies within ``radius_m`` of
         ``xy`` (map frame). Horizontal only: geotag altitude is the noisiest coordinate."""
-        return np.sort(self.within_radius_of_points(
-            np.asarray(xy, dtype=np.float64)[None, :2], radius_m)[1])
+        return np.sort(np.asarray(self._kdtree().query_ball_point(
+            np.asarray(xy, dtype=np.float64)[:2], radius_m), dtype=np.int64))
 
-    def within_radius_of_points(self, points: np.ndarray, radius_m: float
-                                ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`within_radius` of each of (K, 2) map points, in one tree query, flat:
-        ``(counts (K,), entries)``, the entries of point k after those of the points before
-        it (each point's in no particular order)."""
+    def nearest_within(self, points: np.ndarray, radius_m: float, k: int) -> np.ndarray:
+        """(P, k) indices of the ``k`` entries nearest each of (P, 2) map points within
+        ``radius_m`` (horizontal), nearest first, -1 where there are fewer
+        (:func:`nearest_within`)."""
+        return nearest_within(self._kdtree(), points, radius_m, k)
+
+    def _kdtree(self) -> Any:
+        """The KD-tree of the horizontal geotags, built on first use."""
         if self._tree is None:
             from scipy.spatial import cKDTree
 
             self._tree = cKDTree(self.xyz[:, :2])
-        return flat_hits(self._tree.query_ball_point(
-            np.asarray(points, dtype=np.float64).reshape(-1, 2), radius_m))
+        return self._tree
 
 
-def flat_hits(hits: Any) -> tuple[np.ndarray, np.ndarray]:
-    """A KD-tree's per-point hit lists as ``(counts, entries)`` int64 arrays."""
-    counts = np.fromiter(map(len, hits), dtype=np.int64, count=len(hits))
-    entries = np.fromiter(itertools.chain.from_iterable(hits), dtype=np.int64,
-                          count=int(counts.sum()))
-    return counts, entries
+def nearest_within(tree: Any, points: np.ndarray, radius_m: float, k: int) -> np.ndarray:
+    """(P, k) indices of the ``k`` points of a ``scipy.spatial.cKDTree`` nearest each of
+    (P, 2) ``points`` within ``radius_m``, nearest first, -1 where there are fewer.
+
+    One vectorised query (a ball query per point returns Python lists, ten times slower for
+    the thousands of points of a sequence trail)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    dist, idx = tree.query(pts, k=int(k), distance_upper_bound=float(radius_m))
+    idx = np.asarray(idx, dtype=np.int64).reshape(len(pts), int(k))
+    idx[~np.isfinite(np.asarray(dist).reshape(len(pts), int(k)))] = -1
+    return idx
 
 
 def _load_part(path: Path, man: Mapping[str, Any], part: Mapping[str, Any], verify: bool

@@ -49,6 +49,7 @@ class SequenceRanking:
     window_m: float = 100.0
     radius_m: float = 8.0
     candidates: int = 50
+    heading_deg: float = 0.0
 
     @staticmethod
     def of(cfg: RetrievalConfig) -> SequenceRanking | None:
@@ -56,7 +57,7 @@ class SequenceRanking:
         if cfg.sequence_window_m <= 0:
             return None
         return SequenceRanking(cfg.sequence_window_m, cfg.sequence_radius_m,
-                               cfg.sequence_candidates)
+                               cfg.sequence_candidates, cfg.sequence_heading_deg)
 
 
 @dataclass(frozen=True)
@@ -161,14 +162,14 @@ def sequence_scenario(query: np.ndarray, database: np.ndarray, db_xy: np.ndarray
     from scipy.spatial import cKDTree
 
     from lc2_core.database.search import SearchResult
-    from lc2_core.database.sequence import Entries, SequenceHistory, rerank
-    from lc2_core.database.store import flat_hits
+    from lc2_core.database.sequence import NEAREST, Entries, SequenceHistory, rerank
+    from lc2_core.database.store import nearest_within
     from lc2_core.geometry import yaw_of
 
     tree = cKDTree(np.asarray(db_xy, dtype=np.float64))
 
-    def near(points: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
-        return flat_hits(tree.query_ball_point(points, radius_m))
+    def near(points: np.ndarray, radius_m: float) -> np.ndarray:
+        return nearest_within(tree, points, radius_m, NEAREST)
 
     entries = Entries(np.asarray(database, np.float32), np.asarray(db_xy, np.float64),
                       np.asarray(db_yaw, np.float64), near)
@@ -181,7 +182,7 @@ def sequence_scenario(query: np.ndarray, database: np.ndarray, db_xy: np.ndarray
         pool = np.argsort(dist[i], kind="stable")[:k]
         found, score = rerank(entries, query[i], SearchResult(
             pool[None], dist[i, pool][None].astype(np.float32)), view_yaws,
-            odom[i, :2, 3], float(yaws[i]), history, seq.radius_m)
+            odom[i, :2, 3], float(yaws[i]), history, seq.radius_m, seq.heading_deg)
         out[i, found.indices[0]] = score
         history.add(odom[i, :2, 3], float(yaws[i]), query[i])
     return out

@@ -21,7 +21,6 @@ from lc2_core.database.sequence import (
     sequence_distances,
     trail_points,
 )
-from lc2_core.database.store import flat_hits
 from lc2_core.frame import camera_from_config, camera_yaw_deg
 from lc2_core.geometry import yaw_matrix
 from lc2_core.pipeline import RetrievalStage
@@ -32,6 +31,14 @@ S = 1_000_000_000
 
 def _unit(v: np.ndarray) -> np.ndarray:
     return (v / np.linalg.norm(v, axis=-1, keepdims=True)).astype(np.float32)
+
+
+def _near(entries: np.ndarray, points: np.ndarray, r: float, k: int = 4) -> np.ndarray:
+    """(P, k) entries nearest each point within ``r``, by brute force (-1 padding)."""
+    d = np.linalg.norm(points[:, None] - entries[None], axis=-1)
+    order = np.argsort(d, 1, kind="stable")[:, :k]
+    out = np.where(np.take_along_axis(d, order, 1) <= r, order, -1)
+    return np.pad(out, ((0, 0), (0, k - out.shape[1])), constant_values=-1)
 
 
 def test_trail_points_put_the_past_behind_the_candidate_along_its_heading() -> None:
@@ -45,9 +52,8 @@ def test_sequence_distance_is_the_mean_over_the_trail_with_misses() -> None:
     entries = np.array([[0.0, 0.0], [5.0, 0.0], [0.5, 0.0]])
     dist = np.array([[0.2, 0.9, 0.35]])  # the past query's distances to the entries
 
-    def near(points: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
-        return flat_hits([np.flatnonzero(np.linalg.norm(entries - p, axis=1) <= r)
-                          for p in points])
+    def near(points: np.ndarray, r: float) -> np.ndarray:
+        return _near(entries, points, r)
 
     # two candidates heading east at x = 5 and x = 50; the past query lay 5 m behind: at
     # x = 0 for the first (entries 0 and 2 near, the nearer in descriptor wins), nowhere
@@ -88,8 +94,7 @@ def _odom(x: float, shift: np.ndarray) -> np.ndarray:
 def test_rerank_puts_the_right_place_first_where_the_own_view_picks_a_lookalike() -> None:
     rng = np.random.default_rng(4)
     xy, desc = _street(rng)
-    entries = Entries(desc, xy, np.zeros(len(xy)), lambda p, r: flat_hits(
-        [np.flatnonzero(np.linalg.norm(xy - q, axis=1) <= r) for q in p]))
+    entries = Entries(desc, xy, np.zeros(len(xy)), lambda p, r: _near(xy, p, r))
     shift = yaw_matrix(math.radians(35.0), (-300.0, 40.0, 0.0))
     history = SequenceHistory(100.0)
     views = np.array([0.0, math.pi])  # crops ahead and behind, the camera looking ahead
@@ -111,6 +116,61 @@ def test_rerank_puts_the_right_place_first_where_the_own_view_picks_a_lookalike(
     same, own = rerank(entries, q, SearchResult(pool[None], d[pool][None].astype(np.float32)),
                        views, pose[:2, 3], 0.0, SequenceHistory(100.0), 8.0)
     assert same.indices[0, 0] == 7 and own[0] == pytest.approx(d[7], rel=1e-5)
+
+
+def _last_query_seq(entries: Entries, q: np.ndarray, heading_deg: float = 0.0,
+                    entry: int = 30) -> float:
+    """The sequence distance of ``entry`` for query ``q`` at x = 150 heading east, after
+    the queries of :func:`_drive` at x = 100 .. 145 (each crop ahead seeing its place)."""
+    rng = np.random.default_rng(5)
+    history = SequenceHistory(100.0)
+    for k in range(10):
+        history.add(np.array([100.0 + 5 * k, 0.0]), 0.0, _query(entries.descriptors[20 + k],
+                                                                 rng))
+    pool = np.arange(len(entries.xy))
+    d = np.sqrt(np.maximum(0.0, 2 - 2 * (q @ entries.descriptors.T).max(0)))
+    found, seq = rerank(entries, q, SearchResult(pool[None], d[None].astype(np.float32)),
+                        np.array([0.0, math.pi]), np.array([150.0, 0.0]), 0.0, history, 6.0,
+                        heading_deg)
+    return float(seq[list(found.indices[0]).index(entry)])
+
+
+def test_a_query_seen_through_the_crop_behind_still_lays_its_trail_behind() -> None:
+    """A weak view may match the right image best through the crop behind the robot (the
+    street looks alike both ways): that heading lays the trail ahead, where the past
+    queries never were; the crop ahead's heading lays it where they were, and counts."""
+    rng = np.random.default_rng(6)
+    xy, desc = _street(rng)
+    entries = Entries(desc, xy, np.zeros(len(xy)), lambda p, r: _near(xy, p, r))
+    ahead = _query(desc[30], rng)[0]
+    reference = _last_query_seq(entries, _unit(np.stack([ahead, rng.normal(size=D)])))
+    mirrored = _unit(np.stack([ahead, desc[30]]))  # behind matches exactly: heading west
+    assert _last_query_seq(entries, mirrored) == pytest.approx(reference, rel=1e-5)
+    assert reference < 0.5  # the past queries matched where they were (random: ~1.4)
+
+
+def test_a_camera_a_few_degrees_off_the_street_is_met_by_the_heading_tolerance() -> None:
+    """Database cameras looking 12 deg left of the street: the crop's heading lays the
+    trail 12 deg off, 10 m beside the street 50 m back; 12 deg of tolerance lays it on
+    the street, exactly as for cameras looking along it."""
+    rng = np.random.default_rng(7)
+    xy, desc = _street(rng)
+    q = _query(desc[30], rng)
+    near = lambda p, r: _near(xy, p, r)  # noqa: E731
+    along = _last_query_seq(Entries(desc, xy, np.zeros(len(xy)), near), q)
+    off = Entries(desc, xy, np.full(len(xy), math.radians(12.0)), near)
+    assert _last_query_seq(off, q) > along + 0.1
+    assert _last_query_seq(off, q, heading_deg=12.0) == pytest.approx(along, rel=1e-5)
+
+
+def test_nearest_within_finds_the_nearest_entries_within_the_radius() -> None:
+    from scipy.spatial import cKDTree
+
+    from lc2_core.database.store import nearest_within
+
+    tree = cKDTree(np.array([[0.0, 0.0], [3.0, 0.0], [10.0, 0.0], [0.0, 1.0]]))
+    got = nearest_within(tree, np.array([[0.0, 0.0], [9.0, 0.0], [50.0, 0.0]]), 3.5, 3)
+    np.testing.assert_array_equal(got, [[0, 3, 1], [2, -1, -1], [-1, -1, -1]])
 
 
 def test_history_keeps_one_window_of_one_odometry() -> None:
