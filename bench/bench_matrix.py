@@ -2,14 +2,16 @@
 
 Simulates ten towns that no shipped model was trained on (seed 3 is the training town),
 with every LiDAR preset that robots carry here, a custom 32-beam table and a non-grid
-route, then runs ``lc2 eval matrix`` on them with ``model.weights`` as configured (by
-default ``auto``: each dataset gets the shipped model that fits its LiDAR and camera). The
-towns are kept under ``OUT/towns`` and reused; the rows go to ``OUT/matrix.{json,md,png}``.
+route, each with the sessions :data:`SESSIONS`, then runs ``lc2 eval matrix`` on them
+with ``model.weights`` as configured (by default ``auto``: each dataset gets the shipped
+model that fits its LiDAR and camera): database ``day2``, day and night queries
+(:data:`QUERIES`). The towns are kept under ``OUT/towns`` and reused (a town that lacks a
+session is simulated again); the rows go to ``OUT/matrix.{json,md,png}``.
 The README's matrix table is ``OUT/matrix.md``. Inference is eager fp32: ``auto`` picks a
 path by timing, and a bf16 path's descriptors (within ``model.tolerance``) can move a
 borderline query, so a loaded machine would change the numbers.
 
-    python -m bench.bench_matrix [--out out/matrix] [--model M]    # about 10 min on 2 vCPUs
+    python -m bench.bench_matrix [--out out/matrix] [--model M]    # about 12 min on 2 vCPUs
 """
 
 from __future__ import annotations
@@ -25,12 +27,17 @@ import numpy as np
 
 from lc2_core.io import atomic_write_text
 
-__all__ = ["TOWNS", "Town", "main", "run"]
+__all__ = ["QUERIES", "SESSIONS", "TOWNS", "Town", "main", "run"]
+
+#: Sessions of every town: the database drive ``day2``, and a day and a night query drive.
+SESSIONS = ("day1", "day2", "night")
+#: The query sessions of the matrix (the database is ``day2``).
+QUERIES = ("day1", "night")
 
 
 @dataclass(frozen=True)
 class Town:
-    """One dataset of the matrix: ``lc2 sim`` with these options, sessions day2 + night."""
+    """One dataset of the matrix: ``lc2 sim`` with these options and :data:`SESSIONS`."""
 
     name: str
     seed: int
@@ -79,10 +86,10 @@ def simulate_towns(folder: Path, towns: tuple[Town, ...] = TOWNS) -> list[Path]:
     out = []
     for town in towns:
         path = folder / town.name
-        if not (path / "dataset.json").is_file():
+        if not _has_sessions(path):
             argv = ["sim", "--out", str(path), "--seed", str(town.seed), "--sessions",
-                    "day2,night", "--length", f"{town.length_m:g}", "--no-bags", "--no-png",
-                    "--quiet", "--overwrite"]
+                    ",".join(SESSIONS), "--length", f"{town.length_m:g}", "--no-bags",
+                    "--no-png", "--quiet", "--overwrite"]
             if town.lidar != "custom32":
                 argv += ["--lidar", town.lidar]
             if town.curvy:
@@ -96,6 +103,15 @@ def simulate_towns(folder: Path, towns: tuple[Town, ...] = TOWNS) -> list[Path]:
     return out
 
 
+def _has_sessions(path: Path) -> bool:
+    """Whether a simulated town is there with every one of :data:`SESSIONS`."""
+    from lc2_core.dataset import open_dataset
+
+    if not (path / "dataset.json").is_file():
+        return False
+    return set(SESSIONS) <= set(open_dataset(path).sessions)
+
+
 def run(out: Path = Path("out/matrix"), model: str = "") -> dict[str, Any]:
     """Simulate the towns (reused when present), run the matrix, return its rows."""
     from lc2_core.cli.main import main as lc2
@@ -103,19 +119,19 @@ def run(out: Path = Path("out/matrix"), model: str = "") -> dict[str, Any]:
     datasets = simulate_towns(out / "towns")
     config = out / "eval.yaml"
     atomic_write_text(config, json.dumps({"model": {"inference": "eager"}}))
-    argv = ["eval", "matrix", "--data", *map(str, datasets), "--query-sessions", "night",
+    argv = ["eval", "matrix", "--data", *map(str, datasets), "--query-sessions", ",".join(QUERIES),
             "--json", str(out / "matrix.json"), "--config", str(config), "--quiet"]
     if model:
         argv += ["--model", model]
     if lc2(argv) != 0:
         raise RuntimeError("lc2 eval matrix failed")
     doc = json.loads((out / "matrix.json").read_text())
-    return {"model": doc["model"],
-            "rows": {r["dataset"]: {"model": r["model"], "top1": round(r["top1"], 3),
-                                    "top1pct": round(r["top1pct"], 3),
-                                    "seq_top1": round(r["seq_top1"], 3),
-                                    "seq_top1pct": round(r["seq_top1pct"], 3)}
-                     for r in doc["rows"]}}
+    rows: dict[str, dict[str, Any]] = {}
+    for r in doc["rows"]:
+        rows.setdefault(r["dataset"], {})[r["query_session"]] = {
+            "model": r["model"], "top1": round(r["top1"], 3), "top1pct": round(r["top1pct"], 3),
+            "seq_top1": round(r["seq_top1"], 3), "seq_top1pct": round(r["seq_top1pct"], 3)}
+    return {"model": doc["model"], "rows": rows}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from bench.bench_matrix import CUSTOM32, TOWNS, _sim_config
 from lc2_core.config import load_config
 from lc2_core.sensors import lidar_from_config, load_presets
@@ -27,3 +29,20 @@ def test_the_custom_and_curvy_towns_get_their_config(tmp_path: Path) -> None:
     assert load_config(_sim_config(curvy, tmp_path)).sim.route_shape == "curvy"
     plain = next(t for t in TOWNS if t.lidar == "os1-64" and not t.curvy)
     assert _sim_config(plain, tmp_path) is None
+
+
+def test_a_town_without_every_session_is_simulated_again(tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """A town kept from an older matrix (one without a session this matrix needs) is not reused."""
+    import bench.bench_matrix as bm
+    from lc2_core.dataset import open_dataset
+    from test.lc2_core.conftest import write_tiny_town
+
+    town = write_tiny_town(tmp_path / "tiny")
+    have = tuple(open_dataset(town).sessions)
+    monkeypatch.setattr(bm, "SESSIONS", have)
+    assert bm._has_sessions(town)
+    monkeypatch.setattr(bm, "SESSIONS", (*have, "night2"))
+    assert not bm._has_sessions(town)
+    assert not bm._has_sessions(tmp_path / "absent")
+    assert set(bm.QUERIES) == {"day1", "night"} and "day2" in bm.SESSIONS  # day and night
