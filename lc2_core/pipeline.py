@@ -535,6 +535,15 @@ class RetrievalStage:
             self.history.add(pose[0], pose[1], q)
         return candidates(self.db, result, 0, r)
 
+    def awaits_odometry(self, descriptor: np.ndarray, stamp_ns: int) -> bool:
+        """Whether :meth:`query` would rank this query by sequence but no odometry sample at
+        or after its stamp has come yet: its nearest sample may still be on the way (the
+        retrieval node holds such a query until one has, :mod:`lc2_ros.retrieval_node`)."""
+        q = np.asarray(descriptor)
+        latest = self.odometry.latest_ns
+        return (self.history is not None and q.ndim == 2 and q.shape[0] == self._view_yaws.size
+                and (latest is None or latest < stamp_ns))
+
     def describe(self) -> dict[str, Any]:
         """Size, dimension, modality and encoder of the loaded database (for logs)."""
         return {"path": str(self.db.path), "count": len(self.db), "dim": self.db.dim,

@@ -36,9 +36,13 @@ not narrow the search (the graph itself judges it).
 
 Sequence: with ``retrieval.sequence_window_m`` > 0 the node also subscribes ``odom``
 (nav_msgs/Odometry, the robot's odometry the other nodes take) and ranks each LiDAR query's
-candidates by the queries behind it as well (:mod:`lc2_core.database.sequence`); a query
-whose stamp has no odometry sample within ``keyframe.stamp_tolerance_s`` is ranked by its
-own view.
+candidates by the queries behind it as well (:mod:`lc2_core.database.sequence`). A LiDAR
+query waits until an odometry sample at or after its stamp has come (the odometry reaches
+this node as the scan reaches the range-image node, two hops ahead of the descriptor, but
+the executor may take the descriptor first), at most :data:`ODOM_WAIT_S`; then, or when no
+sample lies within ``keyframe.stamp_tolerance_s`` of its stamp, it is ranked by what the
+odometry holds (by its own view without a sample; counted as ``sequence.no_odometry``).
+The ranking is then the one ``lc2 offline`` makes, which feeds the odometry first.
 
 Dropped inputs: ``initial_pose_frame`` (an initial pose not in ``nodes.map_frame``),
 ``bad_initial_pose`` (non-finite), ``wrong_encoding``, ``wrong_descriptor_dim``,
@@ -77,6 +81,9 @@ from lc2_ros.common import (
 )
 from lc2_ros.conversions import array_to_cloud, image_to_array, make_header, odometry_to_matrix
 
+#: Longest wait of a LiDAR query for the odometry at its stamp, wall-clock seconds.
+ODOM_WAIT_S = 0.25
+
 __all__ = ["RetrievalNode", "main"]
 
 OUT = "lc2/loop_candidates"
@@ -110,10 +117,13 @@ class RetrievalNode(Lc2Node):
                                       "structure (build it from a dataset folder): loops are "
                                       "not registered")
         self.subscribe(Image, "lc2/descriptor", self._on_descriptor, qos, "bad_descriptor")
+        self._odom_waiting: OrderedDict[int, tuple[float, Any, np.ndarray,
+                                                   np.ndarray | None]] = OrderedDict()
         if self.cfg.retrieval.sequence_window_m > 0:
             # the odometry places a query's past queries (retrieval.sequence_window_m)
             self.subscribe(Odometry, "odom", self._on_odom, odom_qos(self.cfg.nodes),
                            "bad_odometry", timed=False)
+            self.create_timer(0.05, self._on_odom_timer)
         self._graph_state = ""
         # the control topics steer the search: they stay out of the latency figures
         self.subscribe(PoseWithCovarianceStamped, "/initialpose", self._on_initial_pose,
@@ -187,7 +197,21 @@ class RetrievalNode(Lc2Node):
             self.get_logger().info(f"{why}: retrieval searches the whole database again")
 
     def _on_odom(self, msg: Odometry) -> None:
-        self.stage.on_odom(stamp_to_ns(msg.header.stamp), odometry_to_matrix(msg))
+        stamp = stamp_to_ns(msg.header.stamp)
+        self.stage.on_odom(stamp, odometry_to_matrix(msg))
+        while self._odom_waiting and next(iter(self._odom_waiting)) <= stamp:
+            self._reply(*self._odom_waiting.popitem(last=False)[1][1:])
+
+    def _on_odom_timer(self) -> None:
+        """Answer the queries whose odometry did not come within :data:`ODOM_WAIT_S`."""
+        limit = time.monotonic() - ODOM_WAIT_S
+        with self._core_lock:
+            while self._odom_waiting and next(iter(self._odom_waiting.values()))[0] <= limit:
+                _, stamp, desc, image = self._odom_waiting.popitem(last=False)[1]
+                if self.stage.odometry.at(stamp_to_ns(stamp), int(
+                        self.cfg.keyframe.stamp_tolerance_s * 1e9)) is None:
+                    self.diag.event("sequence.no_odometry")
+                self._reply(stamp, desc, image)
 
     def _on_descriptor(self, msg: Image) -> None:
         if msg.encoding != "32FC1":
@@ -212,6 +236,16 @@ class RetrievalNode(Lc2Node):
         self._answer(msg.header.stamp, desc, self._ranges.pop(stamp, None))
 
     def _answer(self, stamp: Any, desc: np.ndarray, range_image: np.ndarray | None) -> None:
+        """:meth:`_reply` now, or once the odometry at the query's stamp has come."""
+        ns = stamp_to_ns(stamp)
+        if self.stage.awaits_odometry(desc, ns):
+            self._odom_waiting[ns] = (time.monotonic(), stamp, desc, range_image)
+            while len(self._odom_waiting) > self.cfg.nodes.pending_scans:
+                self._reply(*self._odom_waiting.popitem(last=False)[1][1:])
+            return
+        self._reply(stamp, desc, range_image)
+
+    def _reply(self, stamp: Any, desc: np.ndarray, range_image: np.ndarray | None) -> None:
         """Query, register when the range image is at hand, publish the table."""
         found = self.stage.query(desc, stamp_to_ns(stamp))
         regs = None

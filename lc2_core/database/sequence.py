@@ -204,6 +204,11 @@ class PoseBuffer:
         """Forget every sample."""
         self._stamps, self._poses = [], []
 
+    @property
+    def latest_ns(self) -> int | None:
+        """The newest sample's stamp; None when there is none."""
+        return self._stamps[-1] if self._stamps else None
+
     def at(self, stamp_ns: int, tolerance_ns: int) -> tuple[np.ndarray, float] | None:
         """``(xy, yaw)`` of the sample nearest ``stamp_ns``, None when none lies within
         ``tolerance_ns``."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,7 @@ from lc2_core.msgs import cloud_to_array, image_to_array
 from lc2_core.pipeline import EncoderStage, RetrievalStage
 from lc2_ros.conversions import array_to_image, make_header
 from lc2_ros.encoder_node import EncoderNode
-from lc2_ros.retrieval_node import RetrievalNode
+from lc2_ros.retrieval_node import ODOM_WAIT_S, RetrievalNode
 
 S = 1_000_000_000
 
@@ -397,11 +398,24 @@ def test_retrieval_node_ranks_lidar_queries_by_sequence_as_the_stage(
     for k, (i, q) in enumerate(zip(places, queries, strict=True)):
         stamp = (20 + k) * S
         pose = shift @ yaw_matrix(0.0, (2.0 * i, 1.0, 0.0))
-        odom.publish(matrix_to_odometry(pose, make_header(stamp, "odom"), "base_link"))
-        assert ros.spin_until(lambda s=stamp: node.stage.odometry.at(s, 1) is not None)
+        odometry = matrix_to_odometry(pose, make_header(stamp, "odom"), "base_link")
+        if k < len(places) - 1:
+            odom.publish(odometry)
+            assert ros.spin_until(lambda s=stamp: node.stage.odometry.at(s, 1) is not None)
         pub.publish(array_to_image(q, make_header(stamp, "os_lidar"), "32FC1"))
+        if k == len(places) - 1:
+            # its descriptor before its odometry: the query waits for the odometry
+            assert not ros.spin_until(lambda k=k: len(out) == k + 1, 0.15)
+            odom.publish(odometry)
         assert ros.spin_until(lambda k=k: len(out) == k + 1)
         ref.on_odom(stamp, pose)
         expected = [c.db_index for c in ref.query(q, stamp)]
         assert list(cloud_to_array(out[k])["db_index"]) == expected
     assert expected[0] == 28 and own.query(queries[-1])[0].db_index == 5
+    # no odometry comes for a query: after ODOM_WAIT_S it is ranked by its own view, counted
+    t0 = time.monotonic()
+    pub.publish(array_to_image(queries[-1], make_header(90 * S, "os_lidar"), "32FC1"))
+    assert ros.spin_until(lambda: len(out) == len(places) + 1, 5.0)
+    assert time.monotonic() - t0 >= ODOM_WAIT_S
+    assert cloud_to_array(out[-1])["db_index"][0] == 5
+    assert node.diag.snapshot()["events"].get("sequence.no_odometry") == 1
