@@ -537,8 +537,9 @@ class RetrievalStage:
 
     def awaits_odometry(self, descriptor: np.ndarray, stamp_ns: int) -> bool:
         """Whether :meth:`query` would rank this query by sequence but no odometry sample at
-        or after its stamp has come yet: its nearest sample may still be on the way (the
-        retrieval node holds such a query until one has, :mod:`lc2_ros.retrieval_node`)."""
+        or after its stamp has come yet: its nearest sample may still be on the way (a
+        node that gets odometry and queries on separate topics holds such a query until
+        one has)."""
         q = np.asarray(descriptor)
         latest = self.odometry.latest_ns
         return (self.history is not None and q.ndim == 2 and q.shape[0] == self._view_yaws.size

@@ -55,7 +55,7 @@ from __future__ import annotations
 
 import sys
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from typing import Any
 
 import numpy as np
@@ -117,8 +117,10 @@ class RetrievalNode(Lc2Node):
                                       "structure (build it from a dataset folder): loops are "
                                       "not registered")
         self.subscribe(Image, "lc2/descriptor", self._on_descriptor, qos, "bad_descriptor")
-        self._odom_waiting: OrderedDict[int, tuple[float, Any, np.ndarray,
-                                                   np.ndarray | None]] = OrderedDict()
+        # (arrival, stamp ns, stamp, descriptor, range image), in arrival order: queries
+        # may share a stamp
+        self._odom_waiting: deque[tuple[float, int, Any, np.ndarray, np.ndarray | None]] = \
+            deque()
         if self.cfg.retrieval.sequence_window_m > 0:
             # the odometry places a query's past queries (retrieval.sequence_window_m)
             self.subscribe(Odometry, "odom", self._on_odom, odom_qos(self.cfg.nodes),
@@ -199,15 +201,15 @@ class RetrievalNode(Lc2Node):
     def _on_odom(self, msg: Odometry) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
         self.stage.on_odom(stamp, odometry_to_matrix(msg))
-        while self._odom_waiting and next(iter(self._odom_waiting)) <= stamp:
-            self._reply(*self._odom_waiting.popitem(last=False)[1][1:])
+        while self._odom_waiting and self._odom_waiting[0][1] <= stamp:
+            self._reply(*self._odom_waiting.popleft()[2:])
 
     def _on_odom_timer(self) -> None:
         """Answer the queries whose odometry did not come within :data:`ODOM_WAIT_S`."""
         limit = time.monotonic() - ODOM_WAIT_S
         with self._core_lock:
-            while self._odom_waiting and next(iter(self._odom_waiting.values()))[0] <= limit:
-                _, stamp, desc, image = self._odom_waiting.popitem(last=False)[1]
+            while self._odom_waiting and self._odom_waiting[0][0] <= limit:
+                _, _, stamp, desc, image = self._odom_waiting.popleft()
                 if self.stage.odometry.at(stamp_to_ns(stamp), int(
                         self.cfg.keyframe.stamp_tolerance_s * 1e9)) is None:
                     self.diag.event("sequence.no_odometry")
@@ -239,9 +241,9 @@ class RetrievalNode(Lc2Node):
         """:meth:`_reply` now, or once the odometry at the query's stamp has come."""
         ns = stamp_to_ns(stamp)
         if self.stage.awaits_odometry(desc, ns):
-            self._odom_waiting[ns] = (time.monotonic(), stamp, desc, range_image)
+            self._odom_waiting.append((time.monotonic(), ns, stamp, desc, range_image))
             while len(self._odom_waiting) > self.cfg.nodes.pending_scans:
-                self._reply(*self._odom_waiting.popitem(last=False)[1][1:])
+                self._reply(*self._odom_waiting.popleft()[2:])
             return
         self._reply(stamp, desc, range_image)
 
