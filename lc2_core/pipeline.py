@@ -520,8 +520,7 @@ class RetrievalStage:
         r = self._cfg.retrieval
         q = np.asarray(descriptor, dtype=np.float32)
         pose = None
-        if self.history is not None and stamp_ns is not None and q.ndim == 2 \
-                and q.shape[0] == self._view_yaws.size:
+        if stamp_ns is not None and self._by_sequence(q):
             pose = self.odometry.at(stamp_ns, int(self._cfg.keyframe.stamp_tolerance_s * 1e9))
         k = max(r.top_k, r.sequence_candidates) if pose is not None else r.top_k
         p = self.prior
@@ -540,10 +539,14 @@ class RetrievalStage:
         or after its stamp has come yet: its nearest sample may still be on the way (a
         node that gets odometry and queries on separate topics holds such a query until
         one has)."""
-        q = np.asarray(descriptor)
         latest = self.odometry.latest_ns
-        return (self.history is not None and q.ndim == 2 and q.shape[0] == self._view_yaws.size
-                and (latest is None or latest < stamp_ns))
+        return self._by_sequence(np.asarray(descriptor)) and (latest is None
+                                                              or latest < stamp_ns)
+
+    def _by_sequence(self, q: np.ndarray) -> bool:
+        """Whether a query is ranked by sequence when it has a pose: the ranking is on and
+        it is a LiDAR query (one row per configured crop)."""
+        return self.history is not None and q.ndim == 2 and q.shape[0] == self._view_yaws.size
 
     def describe(self) -> dict[str, Any]:
         """Size, dimension, modality and encoder of the loaded database (for logs)."""
